@@ -1,0 +1,33 @@
+"""Data sources: synthetic articulated-chain sequences with ground truth."""
+
+from .synthetic import (
+    Background,
+    Lighting,
+    Occluder,
+    Shadow,
+    SyntheticSequence,
+    capsule_signed_distance,
+    chain_vertices,
+    elastic_rod,
+    finger_3link,
+    random_chain,
+    render_chain,
+    render_elastic_rod,
+    robot_arm_2link,
+)
+
+__all__ = [
+    "SyntheticSequence",
+    "Background",
+    "Lighting",
+    "Shadow",
+    "Occluder",
+    "chain_vertices",
+    "capsule_signed_distance",
+    "render_chain",
+    "render_elastic_rod",
+    "robot_arm_2link",
+    "finger_3link",
+    "elastic_rod",
+    "random_chain",
+]

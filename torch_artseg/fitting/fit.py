@@ -1,0 +1,396 @@
+"""``fit_part``: fit one deformable part per batch item to 2D or 3D points.
+
+The fit follows the physics-based framework (DESIGN.md §2): data forces from
+nearest-point correspondences, integrated by first-order dynamics
+(:class:`~torch_artseg.fitting.optimizer.PhysicsOptimizer`). The damping of
+each parameter is set from the data (the diagonal of the Gauss–Newton matrix
+``sum_i w_i |dx_i/dq|^2``, refreshed as correspondences change), so that one
+time unit moves every parameter by a comparable fraction of its own scale and
+``dt ~ 1`` is stable whatever the units. The fit runs in two stages as in the
+seed: global parameters first (pose, shape, tapering, bending), then, when
+``local=True``, the FEM local deformations regularised by the thin-plate
+energy.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+import torch.autograd.forward_ad as fwAD
+from torch import Tensor
+
+from .._checks import check_finite, check_floating, check_shape
+from ..geometry.rotations import matrix_to_quaternion
+from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_points
+from .correspondence import closest_points
+from .forces import data_energy
+from .optimizer import PhysicsOptimizer
+
+__all__ = ["FitResult", "FitHistory", "FitOptions", "fit_part", "init_from_moments", "fit_model"]
+
+GLOBAL_NAMES = ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")
+
+
+@dataclass
+class FitHistory:
+    """Per-iteration, per-item fitting log; ``to_csv`` writes it (no TensorBoard)."""
+
+    rows: list[dict] = field(default_factory=list)
+
+    def add(self, iteration: int, stage: str, data_e: Tensor, def_e: Tensor, rms: Tensor, dt: Tensor) -> None:
+        for b in range(data_e.shape[0]):
+            self.rows.append(dict(iteration=iteration, item=b, stage=stage, data_energy=float(data_e[b]),
+                                  deformation_energy=float(def_e[b]), rms=float(rms[b]), dt=float(dt[b])))
+
+    def to_csv(self, path) -> None:
+        """Write ``iteration,item,stage,data_energy,deformation_energy,rms,dt`` rows to ``path``."""
+        fields = ["iteration", "item", "stage", "data_energy", "deformation_energy", "rms", "dt"]
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=fields)
+            w.writeheader()
+            w.writerows(self.rows)
+
+
+class FitResult(NamedTuple):
+    """Result of :func:`fit_part` / :func:`fit_model`.
+
+    model: the fitted :class:`PartModel` (B items); params: detached
+    :class:`PartParams`; rms: ``(B,)`` root-mean-square distance of the data
+    to the model (data units); iterations: ``(B,)`` accepted+rejected Euler
+    steps taken while the item was active; converged: ``(B,)`` bool; energy:
+    ``(B,)`` final total energy; history: :class:`FitHistory` or None.
+    """
+
+    model: PartModel
+    params: PartParams
+    rms: Tensor
+    iterations: Tensor
+    converged: Tensor
+    energy: Tensor
+    history: FitHistory | None
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of the fit (all keyword arguments of :func:`fit_part`).
+
+    n_samples: model samples for correspondences (2D contour points, or ``nu`` of the
+    3D grid); max_iter: Euler steps per stage; rtol: convergence tolerance on
+    the relative energy decrease; robust / robust_scale: robust penalty, the
+    scale relative to the part's half-width (``robust_scale * a0 a1``);
+    stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
+    (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
+    fit_bending / fit_taper / fit_shape: which global groups move.
+    """
+
+    n_samples: int = 192
+    max_iter: int = 200
+    rtol: float = 1e-5
+    robust: str | None = None
+    robust_scale: float = 0.5
+    stiffness: tuple[float, float] = (1e-2, 1e-3)
+    refresh: int = 5
+    fit_bending: bool = True
+    fit_taper: bool = True
+    fit_shape: bool = True
+
+
+def _valid_points(points: Tensor, mask: Tensor | None) -> Tensor:
+    check_floating(points, "points")
+    check_shape(points, ("B", "N", (2, 3)), "points")
+    if points.shape[1] < 3:
+        raise ValueError(f"points: expected at least 3 points per item, got {points.shape[1]}")
+    if mask is None:
+        check_finite(points, "points")
+        return torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    check_shape(mask, tuple(points.shape[:2]), "mask")
+    if mask.dtype != torch.bool:
+        raise TypeError(f"mask: expected dtype torch.bool, got {mask.dtype}")
+    check_finite(points.masked_fill(~mask.unsqueeze(-1), 0.0), "points")
+    few = mask.sum(-1) < 3
+    if bool(few.any()):
+        raise ValueError(f"mask: expected at least 3 valid points per item, got items {few.nonzero().flatten().tolist()}")
+    return mask
+
+
+def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: float = 0.35) -> PartParams:
+    """Initial parameters from the data's first and second moments.
+
+    Centre = mean; major axis (model y) = principal direction; semi-axes =
+    98th percentile of the absolute coordinates along each principal axis.
+    Straight (``b0 = 0``), bending zone ``[-bend_zone, bend_zone] * a2``,
+    ``eps = 0.6`` (rounded box), no tapering.
+
+    Args:
+        points: ``(B, N, d)``; mask: ``(B, N)`` bool.
+
+    Returns:
+        :class:`PartParams` with ``local=None``.
+    """
+    mask = _valid_points(points, mask)
+    w = mask.to(points.dtype).unsqueeze(-1)
+    n = w.sum(1)
+    c = (points * w).sum(1) / n
+    X = (points - c.unsqueeze(1)) * w
+    cov = X.transpose(1, 2) @ X / n.unsqueeze(-1)
+    evals, evecs = torch.linalg.eigh(cov)  # ascending
+    d = points.shape[-1]
+    major = evecs[..., -1]
+    proj = X @ evecs  # (B, N, d)
+    big = torch.finfo(points.dtype).max
+    ext = []
+    for k in range(d):
+        a = proj[..., k].abs().masked_fill(~mask, float("nan"))
+        ext.append(torch.nanquantile(a, 0.98, dim=1))
+    ext = torch.stack(ext, -1).clamp_min(1e-6)
+    B = points.shape[0]
+    one = torch.ones(B, dtype=points.dtype, device=points.device)
+    zero = torch.zeros_like(one)
+    a2 = ext[..., -1]
+    if d == 2:
+        angle = torch.atan2(-major[..., 0], major[..., 1])
+        rot, a1, a3, eps = angle, ext[..., 0], None, 0.6 * one
+    else:
+        # model axes: x = middle, y = major, z = minor (right-handed)
+        ex, ey = evecs[..., 1], evecs[..., 2]
+        ez = torch.linalg.cross(ex, ey)
+        R = torch.stack([ex, ey, ez], -1)
+        rot, a1, a3 = matrix_to_quaternion(R), ext[..., 1], ext[..., 0]
+        eps = torch.stack([0.6 * one, 0.6 * one], -1)
+    del big
+    return PartParams(
+        Pose(c, rot), Shape(one, a1, a2, a3, eps),
+        GlobalDeformation(zero.clone(), zero.clone(), -bend_zone * a2, bend_zone * a2), None)
+
+
+def _samples_u(model: PartModel, n: int) -> Tensor:
+    dt, dev = model.translation.dtype, model.translation.device
+    if model.dim == 2:
+        return contour_u(n, dtype=dt, device=dev)
+    from ..models.part import _grid_uv
+
+    return _grid_uv(n, dt, dev)
+
+
+def _replace(p: PartParams, name: str, value: Tensor) -> PartParams:
+    pose, shape, g = p.pose, p.shape, p.deformation
+    if name in Pose._fields:
+        pose = pose._replace(**{name: value})
+    elif name in Shape._fields:
+        shape = shape._replace(**{name: value})
+    elif name in GlobalDeformation._fields:
+        g = g._replace(**{name: value})
+    else:
+        return p._replace(local=value)
+    return PartParams(pose, shape, g, p.local)
+
+
+_ALIASES = {"translation": "translation", "rotation": "rotation"}
+
+
+def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str]) -> Tensor:
+    """``(B, N, d, P)`` Jacobian of the model points at ``u_corr`` w.r.t. the named
+    global parameters (flattened per item, in order), by forward-mode AD."""
+    base = model.params.detach()
+    cols = []
+    for name in names:
+        val = getattr(model, name).detach()
+        flat = val.reshape(val.shape[0], -1)
+        for k in range(flat.shape[1]):
+            tan = torch.zeros_like(flat)
+            tan[:, k] = 1.0
+            with fwAD.dual_level():
+                dual = fwAD.make_dual(val, tan.reshape(val.shape))
+                out = part_points(_replace(base, name, dual), u_corr, fem=model.fem)
+                cols.append(fwAD.unpack_dual(out).tangent)
+    return torch.stack(cols, -1)
+
+
+def _polyline_normals(samples: Tensor, index: Tensor) -> Tensor:
+    """``(B, N, 2)`` unit normals of a closed polyline ``(B, M, 2)`` at the given vertices."""
+    M = samples.shape[1]
+    nxt = torch.gather(samples, 1, ((index + 1) % M).unsqueeze(-1).expand(*index.shape, 2))
+    prv = torch.gather(samples, 1, ((index - 1) % M).unsqueeze(-1).expand(*index.shape, 2))
+    t = nxt - prv
+    n = torch.stack([t[..., 1], -t[..., 0]], -1)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
+
+
+def _local_diag(model: PartModel, u_corr: Tensor, w: Tensor) -> Tensor:
+    """Diagonal of ``sum_i w_i L_i^T L_i`` for the local dofs, shaped like ``model.local``."""
+    L = model.fem.interpolation_matrix(u_corr)  # (B, N, 2n)
+    diag = (w.unsqueeze(-1) * L.square()).sum(1)
+    return diag.reshape(model.local.shape[:-1]).unsqueeze(-1).expand_as(model.local).clone()
+
+
+# Units of each parameter as a power of length: the damping floor scales with
+# (number of data) x length^(2 - 2 p) so that it is dimensionally consistent.
+_LENGTH_POWER = {"translation": 1, "a1": 1, "a2": 1, "a3": 1, "b1": 1, "b2": 1, "local": 1,
+                 "rotation": 0, "eps": 0, "taper": 0, "b0": -1}
+
+
+def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = 1e-4) -> Tensor:
+    p = _LENGTH_POWER.get(name, 0)
+    return rel * n_data * half_length ** (2 - 2 * p)
+
+
+def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,
+              local: bool = False, options: FitOptions = FitOptions(), log: bool = False) -> FitResult:
+    """Fit an existing (warm-started) model batch to data in place.
+
+    Args:
+        model: :class:`PartModel` with B items (its values are the start).
+        points: ``(B, N, d)``; mask: ``(B, N)`` bool; weights: ``(B, N)`` force weights.
+        local: also fit the local deformations after the global stage.
+        options: :class:`FitOptions`.
+        log: record a :class:`FitHistory`.
+
+    Returns:
+        :class:`FitResult`.
+    """
+    mask = _valid_points(points, mask)
+    if points.shape[-1] != model.dim:
+        raise ValueError(f"points: expected dimension {model.dim} for this model, got {points.shape[-1]}")
+    if points.shape[0] != model.batch_size:
+        raise ValueError(f"points: expected batch {model.batch_size} (the model's), got {points.shape[0]}")
+    w = mask.to(points.dtype) if weights is None else weights * mask.to(points.dtype)
+    if weights is not None:
+        check_shape(weights, tuple(points.shape[:2]), "weights")
+        check_finite(weights, "weights")
+    n_data = w.sum(-1).clamp_min(1.0)
+    hist = FitHistory() if log else None
+    o = options
+    u_s = _samples_u(model, o.n_samples)
+    closed = model.dim == 2
+    w0, w1 = o.stiffness
+    def_scale = n_data / (2 * math.pi)
+    B = model.batch_size
+    iterations = torch.zeros(B, dtype=torch.long, device=points.device)
+    converged = torch.zeros(B, dtype=torch.bool, device=points.device)
+
+    names = ["translation", "rotation"]
+    if o.fit_shape:
+        names += ["a1", "a2", "eps"] + (["a3"] if model.dim == 3 else [])
+    if o.fit_taper:
+        names += ["taper"]
+    if o.fit_bending:
+        names += ["b0", "b1", "b2"]
+    stages = [("global", names)]
+    if local and model.local is not None:
+        stages.append(("local", names + ["local"]))
+
+    def energies(include_local: bool) -> tuple[Tensor, Tensor, Tensor]:
+        samples = model(u_s)
+        scale = o.robust_scale * (model.a0 * model.a1).detach()
+        de = data_energy(points, samples, mask=mask, weights=w, robust=o.robust, robust_scale=scale,
+                         closed=closed)
+        if include_local and model.local is not None:
+            ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
+        else:
+            ke = torch.zeros_like(de)
+        return de, ke, samples
+
+    for stage, stage_names in stages:
+        glob = [n for n in stage_names if n != "local"]
+        for p in model.parameters():
+            p.requires_grad_(False)
+        for n in stage_names:
+            getattr(model, n).requires_grad_(True)
+        groups = [dict(params=[getattr(model, n) for n in glob], damping=1.0, matrix=True, name="global")]
+        if "local" in stage_names:
+            groups.append(dict(params=[model.local], damping=1.0, name="local"))
+        opt = PhysicsOptimizer(groups, dt=0.5, grow=2.0, dt_max=1.0, rtol=o.rtol, patience=2, project=model.project_)
+        include_local = stage == "local"
+
+        def closure():
+            opt.zero_grad(set_to_none=False)
+            de, ke, _ = energies(include_local)
+            e = de + ke
+            e.sum().backward()
+            return e.detach()
+
+        for it in range(o.max_iter):
+            if it % o.refresh == 0:
+                with torch.no_grad():
+                    samples_now = model(u_s)
+                    corr = closest_points(points, samples_now, closed=closed)
+                    if model.dim == 2:
+                        u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
+                    else:
+                        u_corr = u_s[corr.index]
+                    J = _global_jacobian(model, u_corr, glob)  # (B, N, d, P)
+                    if closed:
+                        # point-to-line Gauss-Newton: only the normal component of a
+                        # model point's motion changes its distance to the datum
+                        J = (_polyline_normals(samples_now, corr.index).unsqueeze(-1) * J).sum(2, keepdim=True)
+                    J = J.flatten(1, 2)
+                    wj = w.repeat_interleave(J.shape[1] // w.shape[1], dim=1).unsqueeze(-1)
+                    D = J.transpose(1, 2) @ (wj * J)
+                    hl = model.params.half_length().detach()
+                    floor = torch.cat([_damping_floor(n, n_data, hl).unsqueeze(-1).expand(B, getattr(model, n)[0].numel())
+                                       for n in glob], -1)
+                    opt.param_groups[0]["damping"] = D + torch.diag_embed(floor)
+                    if include_local:
+                        d = _local_diag(model, u_corr, w)
+                        K = model.fem.stiffness(w0=w0, w1=w1, dtype=d.dtype, device=d.device).diagonal()
+                        d = d + def_scale.reshape(-1, 1, 1, 1) * K.reshape(1, -1, 2, 1)
+                        d = d + _damping_floor("local", n_data, hl).reshape(-1, 1, 1, 1) * 1e-2
+                        opt.param_groups[1]["damping"] = d
+            was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
+            opt.step(closure)
+            iterations += was_active.long()
+            if log:
+                with torch.no_grad():
+                    de, ke, _ = energies(include_local)
+                    rms = _rms(model, points, mask, u_s, closed)
+                hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
+            if bool(opt.converged.all()):
+                break
+        converged = opt.converged.clone()
+    for p in model.parameters():
+        p.requires_grad_(True)
+    with torch.no_grad():
+        de, ke, _ = energies(local and model.local is not None)
+        rms = _rms(model, points, mask, u_s, closed)
+    return FitResult(model, model.params.detach(), rms, iterations, converged, de + ke, hist)
+
+
+@torch.no_grad()
+def _rms(model: PartModel, points: Tensor, mask: Tensor, u_s: Tensor, closed: bool) -> Tensor:
+    from .correspondence import closest_points
+
+    corr = closest_points(points, model(u_s), closed=closed)
+    m = mask.to(points.dtype)
+    return torch.sqrt((corr.sq_dist * m).sum(-1) / m.sum(-1).clamp_min(1.0))
+
+
+def fit_part(points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,
+             init: PartParams | None = None, local: bool = False, n_nodes: int | tuple[int, int] | None = 16,
+             log: bool = False, **options) -> FitResult:
+    """Fit one deformable part model per batch item to 2D contour points or 3D points.
+
+    Args:
+        points: ``(B, N, 2)`` ordered or unordered contour points (pixels), or
+            ``(B, N, 3)`` surface points. Ragged data: pad and pass ``mask``.
+        mask: ``(B, N)`` bool, False for padding.
+        weights: ``(B, N)`` non-negative force weights (e.g. fuzzy weights).
+        init: starting parameters; default :func:`init_from_moments`.
+        local: fit FEM local deformations after the global stage (default False).
+        n_nodes: FEM nodes (2D: int; 3D: ``(nu, nv)``) used when ``local``.
+        log: keep a :class:`FitHistory` in the result (``history.to_csv(path)``).
+        **options: fields of :class:`FitOptions` (``max_iter``, ``robust``, ...).
+
+    Returns:
+        :class:`FitResult`; a batched call gives what B separate calls give.
+    """
+    opts = FitOptions(**options)
+    mask = _valid_points(points, mask)
+    p0 = init if init is not None else init_from_moments(points, mask=mask)
+    model = PartModel.from_params(p0, n_nodes=n_nodes if local else None)
+    if not local:
+        pass
+    return fit_model(model, points, mask=mask, weights=weights, local=local, options=opts, log=log)

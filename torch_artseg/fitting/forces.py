@@ -1,0 +1,107 @@
+"""Data forces as weighted losses (DESIGN.md §2).
+
+Each datum ``d_i`` pulls its nearest model point ``x_i`` with force
+``f_i = w_i (d_i - x_i)``; with correspondences and weights held fixed this is
+exactly ``-grad`` of ``E = 1/2 sum_i w_i |d_i - x_i|^2``, so autograd yields
+the generalised forces ``f_q = sum_i L_i^T f_i``. A robust option replaces
+``|r|^2`` by ``rho(|r|^2)`` (Cauchy or Huber, scale in data units), which
+bounds the pull of outliers.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import check_finite, check_floating, check_shape
+from .correspondence import closest_points
+
+__all__ = ["robust_rho", "data_energy", "DataForceLoss"]
+
+_ROBUST = (None, "cauchy", "huber")
+
+
+def robust_rho(sq: Tensor, *, kind: str | None, scale: Tensor | float) -> Tensor:
+    """Robust penalty of squared residuals ``sq (...)``; ``kind`` None gives ``sq`` itself.
+
+    ``cauchy``: ``c^2 log(1 + sq / c^2)``; ``huber``: ``sq`` inside ``|r| <= c``,
+    ``2 c |r| - c^2`` outside. ``scale`` is ``c`` in data units, broadcastable.
+    Both equal ``sq`` to first order for small residuals.
+    """
+    if kind is None:
+        return sq
+    c2 = torch.as_tensor(scale, dtype=sq.dtype, device=sq.device) ** 2
+    if kind == "cauchy":
+        return c2 * torch.log1p(sq / c2)
+    if kind == "huber":
+        r = torch.sqrt(sq.clamp_min(torch.finfo(sq.dtype).tiny))
+        c = torch.sqrt(c2)
+        return torch.where(r <= c, sq, 2.0 * c * r - c2)
+    raise ValueError(f"robust: expected one of {_ROBUST}, got {kind!r}")
+
+
+def data_energy(data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
+                weights: Tensor | None = None, robust: str | None = None,
+                robust_scale: Tensor | float = 1.0, closed: bool = True) -> Tensor:
+    """Per-item data energy ``1/2 sum_i m_i w_i rho(|d_i - x_i|^2)``.
+
+    Args:
+        data: ``(B, N, d)`` data points (ragged data: pad and pass ``mask``).
+        samples: ``(B, M, d)`` model samples (closed polyline when ``closed``).
+        mask: ``(B, N)`` bool, False for padding.
+        weights: ``(B, N)`` non-negative force weights (e.g. fuzzy weights).
+        robust, robust_scale: see :func:`robust_rho`.
+        closed: refine correspondences onto the polyline (2D contours).
+
+    Returns:
+        ``(B,)`` energies, differentiable w.r.t. ``data`` and ``samples``.
+    """
+    check_floating(data, "data")
+    check_finite(data if mask is None else data.masked_fill(~mask.unsqueeze(-1), 0.0), "data")
+    corr = closest_points(data, samples, closed=closed)
+    sq = (data - corr.point).square().sum(-1)
+    if robust is not None and not isinstance(robust_scale, (int, float)):
+        robust_scale = torch.as_tensor(robust_scale).reshape(-1, *([1] * (sq.dim() - 1)))
+    rho = robust_rho(sq, kind=robust, scale=robust_scale)
+    w = torch.ones_like(rho) if weights is None else weights
+    if weights is not None:
+        check_shape(weights, tuple(sq.shape), "weights")
+    if mask is not None:
+        check_shape(mask, tuple(sq.shape), "mask")
+        w = w * mask.to(w.dtype)
+    return 0.5 * (w * rho).sum(-1)
+
+
+class DataForceLoss(nn.Module):
+    """Data-force energy as a loss module: data ``(B, N, d)`` against model samples ``(B, M, d)``.
+
+    Usable as a training loss inside another network: differentiable with
+    respect to the model samples (hence the model parameters) and to the data.
+
+    Args:
+        robust: None (default), ``"cauchy"`` or ``"huber"``.
+        robust_scale: robust scale in data units (default 1.0).
+        closed: samples are a closed contour (default True).
+        reduction: ``"none"`` gives ``(B,)``, ``"sum"`` or ``"mean"`` a scalar
+            (``"mean"`` divides by the number of valid data).
+    """
+
+    def __init__(self, *, robust: str | None = None, robust_scale: float = 1.0,
+                 closed: bool = True, reduction: str = "sum") -> None:
+        super().__init__()
+        if robust not in _ROBUST:
+            raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
+        if reduction not in ("none", "sum", "mean"):
+            raise ValueError(f"reduction: expected 'none', 'sum' or 'mean', got {reduction!r}")
+        self.robust, self.robust_scale, self.closed, self.reduction = robust, robust_scale, closed, reduction
+
+    def forward(self, data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
+                weights: Tensor | None = None) -> Tensor:
+        e = data_energy(data, samples, mask=mask, weights=weights, robust=self.robust,
+                        robust_scale=self.robust_scale, closed=self.closed)
+        if self.reduction == "none":
+            return e
+        if self.reduction == "sum":
+            return e.sum()
+        n = data.shape[0] * data.shape[1] if mask is None else mask.sum()
+        return e.sum() / n

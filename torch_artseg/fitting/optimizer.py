@@ -1,0 +1,196 @@
+"""First-order Lagrangian dynamics as a ``torch.optim.Optimizer`` (DESIGN.md §2).
+
+The dynamics ``D dq/dt + K q = f_q`` integrated by explicit Euler give
+``q <- q + dt D^-1 (f_q - K q)``. With ``f_q - K q = -grad E`` for the total
+energy ``E`` (data energy + deformation energy ``1/2 q^T K q``), each step is a
+gradient step preconditioned by the damping ``D``. Explicit Euler is stable
+only for ``dt < 2 / lambda_max(D^-1 H)``; :class:`PhysicsOptimizer` keeps it
+stable by adapting ``dt`` per batch item: a step that raises an item's energy
+is undone for that item and its ``dt`` halved, an accepted step grows ``dt``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+__all__ = ["PhysicsOptimizer", "max_stable_dt"]
+
+
+def max_stable_dt(K: Tensor, damping: Tensor | float = 1.0, *, iterations: int = 50) -> Tensor:
+    """Largest stable explicit-Euler step ``2 / lambda_max(D^-1 K)`` for ``D dq/dt = -K q``.
+
+    Args:
+        K: ``(..., n, n)`` symmetric positive semi-definite stiffness.
+        damping: scalar or ``(..., n)`` diagonal of ``D``.
+
+    Returns:
+        ``(...)`` step bound (``inf`` where K is zero).
+    """
+    d = torch.as_tensor(damping, dtype=K.dtype, device=K.device)
+    dinv_sqrt = d.expand(K.shape[:-1]).rsqrt()
+    A = dinv_sqrt.unsqueeze(-1) * K * dinv_sqrt.unsqueeze(-2)
+    lam = torch.linalg.eigvalsh(0.5 * (A + A.transpose(-1, -2)))[..., -1]
+    return torch.where(lam > 0, 2.0 / lam.clamp_min(torch.finfo(K.dtype).tiny),
+                       torch.full_like(lam, float("inf")))
+
+
+class PhysicsOptimizer(torch.optim.Optimizer):
+    """Explicit-Euler integration of first-order Lagrangian dynamics, batched.
+
+    Parameter groups take a ``damping`` (float, or a tensor broadcastable to
+    each parameter: a per-parameter, per-item diagonal of ``D``; default 1.0),
+    or, with ``matrix=True`` in the group, a per-item symmetric positive
+    definite matrix ``(B, P, P)`` over the group's parameters flattened per
+    item and concatenated in order (a coupled damping, e.g. Gauss–Newton).
+    Every parameter's first dimension is the batch item ``B``; the closure
+    must zero the gradients, compute the per-item total energies ``(B,)``,
+    call ``backward`` on their sum and return them (detached or not).
+
+    Args:
+        params: parameters or groups.
+        dt: initial time step (default 1.0); kept per item.
+        adaptive: undo energy-increasing steps per item and halve ``dt``;
+            grow ``dt`` by ``grow`` on success (default True).
+        grow, shrink: ``dt`` factors (defaults 1.25 and 0.5).
+        dt_min, dt_max: bounds on ``dt`` (defaults 1e-8 and 1e3).
+        rtol, patience: an item is *converged* when its energy decreased by
+            less than ``rtol`` relative (plus ``atol``) for ``patience``
+            consecutive accepted steps (defaults 1e-5, 3, atol 1e-12); converged
+            items are frozen. ``converged`` and ``dt`` are exposed as tensors.
+        project: optional callable applied in place to the proposed parameters
+            before they are evaluated (constraints such as positive sizes), so
+            that accepted energies are those of feasible parameters.
+    """
+
+    def __init__(self, params, *, dt: float = 1.0, damping: float | Tensor = 1.0, adaptive: bool = True,
+                 grow: float = 1.25, shrink: float = 0.5, dt_min: float = 1e-8, dt_max: float = 1e3,
+                 rtol: float = 1e-5, atol: float = 1e-12, patience: int = 3,
+                 project: Callable[[], None] | None = None) -> None:
+        if not dt > 0:
+            raise ValueError(f"dt: expected > 0, got {dt}")
+        if not (0 < shrink < 1 <= grow):
+            raise ValueError(f"expected 0 < shrink < 1 <= grow, got shrink={shrink}, grow={grow}")
+        super().__init__(params, dict(damping=damping))
+        self.adaptive, self.grow, self.shrink = adaptive, grow, shrink
+        self.dt_min, self.dt_max, self.dt0 = dt_min, dt_max, dt
+        self.rtol, self.atol, self.patience = rtol, atol, patience
+        self.project = project
+        self._energy: Tensor | None = None
+        self.dt: Tensor | None = None
+        self.converged: Tensor | None = None
+        self._quiet: Tensor | None = None
+        self.accepted: Tensor | None = None
+
+    def _params(self):
+        for g in self.param_groups:
+            for p in g["params"]:
+                if p.requires_grad:
+                    yield g, p
+
+    def _bview(self, t: Tensor, p: Tensor) -> Tensor:
+        return t.reshape(-1, *([1] * (p.dim() - 1))).to(p.dtype)
+
+    @torch.no_grad()
+    def _init(self, energy: Tensor) -> None:
+        B = energy.shape[0]
+        kw = dict(dtype=energy.dtype, device=energy.device)
+        self.dt = torch.full((B,), self.dt0, **kw)
+        self.converged = torch.zeros(B, dtype=torch.bool, device=energy.device)
+        self._quiet = torch.zeros(B, dtype=torch.long, device=energy.device)
+        self.accepted = torch.ones(B, dtype=torch.bool, device=energy.device)
+
+    def step(self, closure: Callable[[], Tensor]) -> Tensor:  # type: ignore[override]
+        """One Euler step for every unconverged item; returns the per-item energies ``(B,)``."""
+        if closure is None:
+            raise ValueError("closure: PhysicsOptimizer needs a closure returning per-item energies (B,)")
+        if self._energy is None:
+            with torch.enable_grad():
+                e = closure()
+            e = self._as_batch(e)
+            self._init(e)
+            self._energy = e.detach()
+            self._save_grads()
+        E0 = self._energy
+        active = ~self.converged
+        # propose q + dt D^-1 (f_q - K q) = q - dt D^-1 grad E
+        with torch.no_grad():
+            for g, p in self._params():
+                self.state[p]["q0"] = p.detach().clone()
+            for g in self.param_groups:
+                for p, step in self._group_steps(g):
+                    scale = self._bview(self.dt * active.to(self.dt.dtype), p)
+                    p.sub_(scale * step)
+            if self.project is not None:
+                self.project()
+        with torch.enable_grad():
+            e1 = self._as_batch(closure()).detach()
+        with torch.no_grad():
+            ok = (e1 <= E0) | ~torch.isfinite(E0) if self.adaptive else torch.isfinite(e1)
+            ok = ok & torch.isfinite(e1)
+            ok = ok | ~active
+            self.accepted = ok & active
+            for g, p in self._params():
+                st = self.state[p]
+                okv = self._bview(ok, p).bool()
+                p.copy_(torch.where(okv, p, st["q0"]))
+                if p.grad is not None and "g0" in st:
+                    st["g0"] = torch.where(okv, p.grad, st["g0"])
+            e_new = torch.where(ok, e1, E0)
+            # dt-independent convergence test: the preconditioned decrement
+            # g^T D^-1 g (the energy a unit step would remove) is small
+            rel = self._decrement(e_new.shape[0]) <= self.rtol * e_new.abs() + self.atol
+            self._quiet = torch.where(self.accepted & rel, self._quiet + 1,
+                                      torch.where(self.accepted, torch.zeros_like(self._quiet), self._quiet))
+            self.dt = torch.where(self.accepted, self.dt * self.grow, self.dt * self.shrink)
+            self.dt = torch.where(active, self.dt.clamp(self.dt_min, self.dt_max), self.dt)
+            stuck = active & ~ok & (self.dt <= self.dt_min * 1.000001)
+            self.converged = self.converged | (self._quiet >= self.patience) | stuck
+            self._energy = e_new
+        return e_new
+
+    def _group_steps(self, g: dict) -> list[tuple[Tensor, Tensor]]:
+        """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping)."""
+        ps = [p for p in g["params"] if p.requires_grad and self.state[p].get("g0") is not None]
+        if not ps:
+            return []
+        D = g["damping"]
+        if g.get("matrix", False):
+            B = ps[0].shape[0]
+            flat = torch.cat([self.state[p]["g0"].reshape(B, -1) for p in ps], -1)
+            L, info = torch.linalg.cholesky_ex(D)
+            if bool((info != 0).any()):
+                raise ValueError("damping: expected symmetric positive definite (B, P, P) matrices")
+            step = torch.cholesky_solve(flat.unsqueeze(-1), L).squeeze(-1)
+            out, k = [], 0
+            for p in ps:
+                n = p[0].numel()
+                out.append((p, step[:, k:k + n].reshape(p.shape)))
+                k += n
+            return out
+        return [(p, self.state[p]["g0"] / torch.as_tensor(D, dtype=p.dtype, device=p.device)) for p in ps]
+
+    def _decrement(self, B: int) -> Tensor:
+        dec = None
+        for g in self.param_groups:
+            for p, step in self._group_steps(g):
+                term = (self.state[p]["g0"] * step).reshape(B, -1).sum(-1)
+                dec = term if dec is None else dec + term
+        return torch.zeros(B) if dec is None else dec
+
+    def _as_batch(self, e: Tensor) -> Tensor:
+        if not isinstance(e, Tensor):
+            raise TypeError(f"closure: expected it to return a Tensor of energies, got {type(e).__name__}")
+        return e.reshape(1) if e.dim() == 0 else e
+
+    @torch.no_grad()
+    def _save_grads(self) -> None:
+        for _, p in self._params():
+            if p.grad is not None:
+                self.state[p]["g0"] = p.grad.detach().clone()
+
+    def reset(self) -> None:
+        """Forget the cached energy (call after changing the problem, e.g. new correspondences or data)."""
+        self._energy = None

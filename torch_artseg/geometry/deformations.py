@@ -1,0 +1,155 @@
+"""Global deformations: tapering, Barr-style bending and the seed's piecewise bending.
+
+All functions act on model-frame points ``(..., N, 2)`` or ``(..., N, 3)`` whose
+second coordinate ``y`` is the major axis; they are the identity at zero
+parameters and differentiable everywhere (including at zero curvature).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .._checks import check_finite, check_floating, check_shape
+
+__all__ = [
+    "taper",
+    "barr_bend",
+    "piecewise_bend",
+    "bending_zone",
+    "FIXED",
+    "BENDING",
+    "RELOCATION",
+    "safe_sinc",
+    "safe_versinc",
+]
+
+#: Zone labels returned by :func:`bending_zone`.
+FIXED, BENDING, RELOCATION = 0, 1, 2
+
+
+def _series_cut(dtype: torch.dtype) -> float:
+    return 1e-3 if dtype == torch.float64 else 2e-2
+
+
+def safe_sinc(theta: Tensor) -> Tensor:
+    """``sin(theta) / theta`` with value 1 and exact finite gradients at 0."""
+    small = theta.abs() < _series_cut(theta.dtype)
+    t = torch.where(small, torch.ones_like(theta), theta)
+    t2 = theta * theta
+    series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+    return torch.where(small, series, torch.sin(t) / t)
+
+
+def safe_versinc(theta: Tensor) -> Tensor:
+    """``(1 - cos(theta)) / theta`` with value 0 and exact finite gradients at 0."""
+    small = theta.abs() < _series_cut(theta.dtype)
+    t = torch.where(small, torch.ones_like(theta), theta)
+    t2 = theta * theta
+    series = theta / 2.0 - theta * t2 / 24.0 + theta * t2 * t2 / 720.0
+    return torch.where(small, series, (1.0 - torch.cos(t)) / t)
+
+
+def _check_points(points: Tensor) -> None:
+    check_shape(points, ("*", "N", (2, 3)), "points")
+    check_floating(points, "points")
+
+
+def taper(points: Tensor, t: Tensor, half_length: Tensor) -> Tensor:
+    """Linear tapering along the major axis ``y``.
+
+    The minor coordinates (x, and z in 3D) are scaled by ``1 + t y / half_length``.
+
+    Args:
+        points: ``(..., N, 2|3)`` model-frame points.
+        t: ``(...)`` tapering coefficient (0 = none; ``|t| < 1`` keeps the part convex).
+        half_length: ``(...)`` positive normaliser, usually ``a0 a2``.
+
+    Returns:
+        ``(..., N, 2|3)`` tapered points.
+    """
+    _check_points(points)
+    y = points[..., 1]
+    scale = 1.0 + t.unsqueeze(-1) * y / half_length.unsqueeze(-1)
+    out = points * scale.unsqueeze(-1)
+    return torch.cat([out[..., :1], points[..., 1:2], out[..., 2:]], dim=-1)
+
+
+def barr_bend(points: Tensor, k: Tensor, y0: Tensor, ymin: Tensor, ymax: Tensor) -> Tensor:
+    """Barr's (1984) bending of the x coordinate along the ``y`` axis.
+
+    ``yh = clamp(y, ymin, ymax)``, ``theta = k (yh - y0)``;
+    ``X = cos(theta) x + (1 - cos theta)/k + sin(theta)(y - yh)``,
+    ``Y = -sin(theta) x + y0 + sin(theta)/k + cos(theta)(y - yh)``; z unchanged.
+    The centre of bending ``y0`` is a free parameter (the seed's variant ties
+    it to the middle of the zone, see :func:`piecewise_bend`).
+
+    Args:
+        points: ``(..., N, 2|3)``; k: ``(...)`` curvature (1/length, may be 0);
+        y0, ymin, ymax: ``(...)`` with ``ymin <= ymax``.
+
+    Returns:
+        ``(..., N, 2|3)`` bent points; exact and with finite gradients at ``k = 0``.
+    """
+    _check_points(points)
+    x, y = points[..., 0], points[..., 1]
+    k, y0, lo, hi = (v.unsqueeze(-1) for v in (k, y0, ymin, ymax))
+    yh = torch.minimum(torch.maximum(y, lo), hi)
+    s = yh - y0
+    theta = k * s
+    c, sn = torch.cos(theta), torch.sin(theta)
+    rest = y - yh
+    big_x = c * x + s * safe_versinc(theta) + sn * rest
+    big_y = -sn * x + y0 + s * safe_sinc(theta) + c * rest
+    return torch.cat([torch.stack([big_x, big_y], dim=-1), points[..., 2:]], dim=-1)
+
+
+def check_bending_params(b0: Tensor, b1: Tensor, b2: Tensor) -> None:
+    """Raise ``ValueError`` for non-finite bending parameters or ``b1 > b2``."""
+    for name, v in (("b0", b0), ("b1", b1), ("b2", b2)):
+        check_floating(v, name)
+        check_finite(v, name)
+    if bool((b1 > b2).any()):
+        raise ValueError(
+            f"bending zone: expected b1 <= b2, got b1 - b2 up to {float((b1 - b2).max()):.6g}"
+        )
+
+
+def piecewise_bend(points: Tensor, b0: Tensor, b1: Tensor, b2: Tensor) -> Tensor:
+    """The seed's piecewise bending, eq. (1–2), along the second coordinate.
+
+    With ``yh = clamp(y, b1, b2)``, ``y0 = (b1 + b2) / 2``, ``theta = b0 (yh - y0)``:
+    ``X = cos(theta) x + (1 - cos theta)/b0 + sin(theta)(y - yh)``,
+    ``Y = -sin(theta) x + y0 + sin(theta)/b0 + cos(theta)(y - yh)``, z unchanged.
+    The fixed zone ``y <= b1`` and the relocation zone ``y >= b2`` move
+    rigidly, the bending zone bends with constant curvature ``b0``. The
+    ``1/b0`` terms are evaluated as ``(yh - y0) sinc(theta)`` and
+    ``(yh - y0)(1 - cos theta)/theta`` (series near 0), so that the function
+    is exactly the identity at ``b0 = 0`` with finite gradients there.
+
+    Args:
+        points: ``(..., N, 2)`` or ``(..., N, 3)`` model-frame points.
+        b0: ``(...)`` curvature of the bending zone (1 / length units).
+        b1, b2: ``(...)`` ends of the bending zone along y, ``b1 <= b2``.
+
+    Returns:
+        Bent points, same shape as ``points``.
+    """
+    _check_points(points)
+    check_bending_params(b0, b1, b2)
+    return barr_bend(points, b0, 0.5 * (b1 + b2), b1, b2)
+
+
+def bending_zone(y: Tensor, b1: Tensor, b2: Tensor) -> Tensor:
+    """Zone of each point: :data:`FIXED` (``y <= b1``), :data:`BENDING`, :data:`RELOCATION` (``y >= b2``).
+
+    Args:
+        y: ``(..., N)`` undeformed major-axis coordinate; b1, b2: ``(...)``.
+
+    Returns:
+        ``(..., N)`` int64 zone labels.
+    """
+    lo, hi = b1.unsqueeze(-1), b2.unsqueeze(-1)
+    zone = torch.full(y.shape, BENDING, dtype=torch.int64, device=y.device)
+    zone = torch.where(y <= lo, torch.full_like(zone, FIXED), zone)
+    return torch.where(y >= hi, torch.full_like(zone, RELOCATION), zone)

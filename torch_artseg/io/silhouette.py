@@ -1,0 +1,480 @@
+"""Foreground/background separation of a single object on a smooth background.
+
+No user mask is needed. The model of a frame is: a background that varies smoothly
+across the image (gradient, vignette: a low-order polynomial surface per colour
+channel), additive noise, soft cast shadows (a moderate darkening of the background
+that keeps its chromaticity) and one object of any colour that differs from the
+background in colour or brightness.
+
+Algorithm (:class:`Segmenter`):
+
+1. Fit the background surface, by robust (trimmed, iterated) least squares, to a band
+   along the image border, then refit it on all pixels classified as background.
+2. Noise scale per channel: robust (MAD) spread of the background residuals, floored by
+   the spread of neighbouring-pixel differences and by one grey level.
+3. Distance ``z`` = colour distance to the background normalised by the noise scale.
+   Pixels explained as shadow (darker than the background by a ratio in
+   ``[shadow_ratio, 1]`` with the background's chromaticity) are never object.
+4. Threshold: Otsu on ``z``, then the midpoint between background and the object's
+   typical contrast (iterated ``t = median(z | z > t) / 2``), never below a noise bound.
+   Low-contrast blurred shadows thus stay background.
+5. Morphological opening, largest connected component (and components at least
+   ``keep_ratio`` times its area), holes filled.
+6. Sub-pixel score: ``z`` divided by the *local* contrast of the object (a normalised
+   Gaussian average of ``z`` over the object's interior), so that ``0.5`` sits at the
+   middle of each blurred edge whatever the object's local colour. The final mask is
+   ``score > 0.5`` near the coarse mask.
+
+Coordinates are (x = column, y = row), origin at the centre of the top-left pixel.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from .frames import InputError
+
+__all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score"]
+
+_N_FINE = 20000  # pixels of the regular subgrid used for statistics and the first fit
+_N_FIT = 3000  # pixels of the regular subgrid used for the per-frame refit
+
+
+class Segmentation(NamedTuple):
+    """Result of :meth:`Segmenter.segment`.
+
+    Attributes:
+        mask: ``bool (H, W)``, ``True`` on the object.
+        score: ``float32 (H, W)`` in ``[0, 1]``; ``0.5`` is the object's edge (use it for
+            sub-pixel contours); shadow pixels are capped below ``0.5``.
+        background: ``float32 (H, W, 3)`` fitted background, RGB in ``[0, 1]``.
+        noise: ``float32 (3,)`` noise scale per RGB channel, in ``[0, 1]`` units.
+        threshold: the coarse threshold on the normalised distance (noise units).
+    """
+
+    mask: np.ndarray
+    score: np.ndarray
+    background: np.ndarray
+    noise: np.ndarray
+    threshold: float
+
+
+class _Full(NamedTuple):
+    seg: Segmentation
+    z: np.ndarray
+    t_mid: float
+    dilated: np.ndarray
+
+
+def _otsu(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold of 1-D non-negative ``values``."""
+    hi = float(values.max()) if values.size else 0.0
+    if hi <= 0.0:
+        return 0.0
+    hist, edges = np.histogram(values, bins=bins, range=(0.0, hi))
+    hist = hist.astype(np.float64)
+    centers = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    total = w0[-1]
+    w1 = total - w0
+    m0 = np.cumsum(hist * centers)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu0 = m0 / w0
+        mu1 = (m0[-1] - m0) / w1
+        between = w0 * w1 * (mu0 - mu1) ** 2
+    between = np.nan_to_num(between, nan=-1.0, posinf=-1.0)
+    return float(edges[int(np.argmax(between)) + 1])
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill background regions of ``mask`` (uint8 0/1) not connected to the border."""
+    h, w = mask.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = mask
+    ff_mask = np.zeros((h + 4, w + 4), np.uint8)
+    cv2.floodFill(pad, ff_mask, (0, 0), 2, flags=4)
+    return (pad[1:-1, 1:-1] != 2).astype(np.uint8)
+
+
+def _keep_components(mask: np.ndarray, keep_ratio: float) -> tuple[np.ndarray, int]:
+    """Keep the largest 8-connected component and those with area >= keep_ratio * largest.
+
+    Returns the cleaned uint8 mask and the largest component's area (0 if none)."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(mask), 0
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = int(areas.max())
+    kept = np.flatnonzero(areas >= keep_ratio * big) + 1
+    if len(kept) == n - 1:
+        return (mask != 0).astype(np.uint8), big
+    if len(kept) == 1:
+        return (lab == kept[0]).astype(np.uint8), big
+    keep = np.zeros(n, np.uint8)
+    keep[kept] = 1
+    return keep[lab], big
+
+
+class Segmenter:
+    """Separate one object from a smooth background, frame after frame.
+
+    The background model (polynomial coefficients and noise scale) is kept between
+    calls: from the second frame on it is reused and refitted on the pixels classified
+    as background, which is faster and more stable than starting afresh. Call
+    :meth:`reset` when the scene changes. Frames of another size reset it.
+
+    Args (all keyword-only):
+        degree: total degree of the background polynomial per channel (default 2:
+            ``1, x, y, x^2, xy, y^2``; use 3 or 4 for strong vignetting).
+        border: width of the border band used for the first fit, as a fraction of
+            ``min(W, H)`` (default 0.05, at least 2 px).
+        shadow_ratio: smallest brightness ratio (pixel / background) explained as a
+            shadow when the chromaticity is kept (default 0.6, i.e. up to 40 %
+            darkening); ``None`` disables shadow handling. Objects darker than the
+            background only by a ratio above it and of the same chromaticity are
+            taken for shadow.
+        min_noise_threshold: lower bound of the threshold on the normalised colour
+            distance (noise units, default 5.0).
+        keep_ratio: components smaller than this fraction of the largest are dropped
+            (default 0.2).
+        min_area: an object must cover at least this fraction of the image (default
+            0.0005) or :class:`InputError` is raised.
+        max_area: an object covering more than this fraction (default 0.9) is rejected
+            with :class:`InputError` (the background could not be told apart).
+        fill_holes: fill holes of the silhouette (default True).
+    """
+
+    def __init__(
+        self,
+        *,
+        degree: int = 2,
+        border: float = 0.05,
+        shadow_ratio: float | None = 0.6,
+        min_noise_threshold: float = 5.0,
+        keep_ratio: float = 0.2,
+        min_area: float = 0.0005,
+        max_area: float = 0.9,
+        fill_holes: bool = True,
+    ) -> None:
+        if not isinstance(degree, int) or not 0 <= degree <= 6:
+            raise ValueError(f"degree: expected an int in [0, 6], got {degree!r}")
+        if not 0.0 < border < 0.5:
+            raise ValueError(f"border: expected a fraction in (0, 0.5), got {border}")
+        if shadow_ratio is not None and not 0.0 < shadow_ratio < 1.0:
+            raise ValueError(f"shadow_ratio: expected None or a ratio in (0, 1), got {shadow_ratio}")
+        if not min_noise_threshold > 0:
+            raise ValueError(f"min_noise_threshold: expected > 0, got {min_noise_threshold}")
+        if not 0.0 <= keep_ratio <= 1.0:
+            raise ValueError(f"keep_ratio: expected a fraction in [0, 1], got {keep_ratio}")
+        if not 0.0 <= min_area < max_area <= 1.0:
+            raise ValueError(
+                f"min_area, max_area: expected 0 <= min_area < max_area <= 1, got {min_area}, {max_area}"
+            )
+        self.degree = degree
+        self.border = float(border)
+        self.shadow_ratio = shadow_ratio
+        self.min_noise_threshold = float(min_noise_threshold)
+        self.keep_ratio = float(keep_ratio)
+        self.min_area = float(min_area)
+        self.max_area = float(max_area)
+        self.fill_holes = bool(fill_holes)
+        self._size: tuple[int, int] | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the background model (the next frame is fitted from its border)."""
+        self._coef: np.ndarray | None = None  # (K, 3)
+        self._noise: np.ndarray | None = None  # (3,)
+
+    def _prepare(self, h: int, w: int) -> None:
+        if self._size == (w, h):
+            return
+        self._size = (w, h)
+        self.reset()
+        d = self.degree
+        xs = np.linspace(-1.0, 1.0, w) if w > 1 else np.zeros(1)
+        ys = np.linspace(-1.0, 1.0, h) if h > 1 else np.zeros(1)
+        self._powers = [(i, k - i) for k in range(d + 1) for i in range(k, -1, -1)]  # (x^i, y^j)
+        self._xp = np.stack([xs**i for i in range(d + 1)], axis=1).astype(np.float32)  # (W, d+1)
+        self._yp = np.stack([ys**j for j in range(d + 1)], axis=1).astype(np.float32)  # (H, d+1)
+        # Two regular subgrids: a fine one for statistics (thresholds, first fit) and a
+        # coarse one for the per-frame refit.
+        self._grids = {}
+        for key, n_target in (("fine", _N_FINE), ("fit", _N_FIT)):
+            step = max(1, int(round(np.sqrt(h * w / n_target))))
+            xps, yps = self._xp[::step], self._yp[::step]
+            a = np.stack(
+                [(yps[:, j][:, None] * xps[:, i][None, :]).ravel() for i, j in self._powers], axis=1
+            ).astype(np.float32)
+            self._grids[key] = (step, a)
+        step = self._grids["fine"][0]
+        bw = max(2, int(round(self.border * min(w, h))))
+        rr = np.arange(0, h, step)[:, None]
+        cc = np.arange(0, w, step)[None, :]
+        self._fine_border = ((rr < bw) | (rr >= h - bw) | (cc < bw) | (cc >= w - bw)).ravel()
+        self._kernel3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+        self._kernel5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+
+    # ------------------------------------------------------------------ background fit
+
+    def _eval(self, coef: np.ndarray, step: int = 1) -> np.ndarray:
+        """Background image (h, w, 3) float32 on the grid of ``step``, evaluated separably."""
+        xp, yp = self._xp[::step], self._yp[::step]
+        d = self.degree
+        chans = []
+        for c in range(3):
+            cm = np.zeros((d + 1, d + 1), np.float32)  # [j, i]
+            for k, (i, j) in enumerate(self._powers):
+                cm[j, i] = coef[k, c]
+            chans.append(yp @ (cm @ xp.T))
+        return cv2.merge(chans)
+
+    @staticmethod
+    def _lsq(a: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Least squares ``a @ c ~ y`` by normal equations in float64: (K, 3)."""
+        a64 = a.astype(np.float64)
+        ata = a64.T @ a64
+        ata[np.diag_indices_from(ata)] += 1e-9 * max(1.0, float(np.trace(ata)))
+        return np.linalg.solve(ata, a64.T @ y.astype(np.float64)).astype(np.float32)
+
+    @staticmethod
+    def _mad(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-column median and MAD-based scale (1.4826 MAD) of ``r`` (n, C)."""
+        rt = np.ascontiguousarray(r.T)
+        med = np.median(rt, axis=1)
+        return med, 1.4826 * np.median(np.abs(rt - med[:, None]), axis=1)
+
+    def _robust_fit(self, a: np.ndarray, y: np.ndarray, iters: int = 3) -> tuple[np.ndarray, np.ndarray]:
+        """Trimmed least squares ``a @ c ~ y``: coefficients (K, 3) and MAD scale (3,)."""
+        keep = np.ones(len(y), bool)
+        coef = np.zeros((a.shape[1], y.shape[1]), np.float32)
+        scale = np.full(y.shape[1], 1.0 / 255.0, np.float32)
+        for _ in range(iters):
+            if keep.sum() < 2 * a.shape[1]:
+                break
+            coef = self._lsq(a[keep], y[keep])
+            r = y - a @ coef
+            med, scale = self._mad(r[keep])
+            scale = np.maximum(scale, 1.0 / 255.0).astype(np.float32)
+            keep = np.all(np.abs(r - med) <= 3.0 * scale, axis=1)
+        return coef, scale
+
+    @staticmethod
+    def _diff_noise(img: np.ndarray) -> np.ndarray:
+        """Per-channel noise from horizontal neighbour differences (robust to edges)."""
+        rows = img[:: max(1, img.shape[0] // 16)]
+        d = np.abs(rows[:, 1:] - rows[:, :-1]).reshape(-1, img.shape[2])
+        return (1.4826 / np.sqrt(2.0) * np.median(np.ascontiguousarray(d.T), axis=1)).astype(np.float32)
+
+    # ------------------------------------------------------------------ segmentation
+
+    def _distance(self, img: np.ndarray, bg: np.ndarray, sigma: np.ndarray):
+        """Normalised colour distance z and shadow flags, both (h, w), for images (h, w, 3)."""
+        wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        diff = cv2.subtract(img, bg)
+        z = cv2.sqrt(cv2.transform(cv2.multiply(diff, diff), wts))
+        if self.shadow_ratio is None:
+            return z, np.zeros(z.shape, bool)
+        fb = cv2.transform(cv2.multiply(img, bg), wts)
+        bb = cv2.transform(cv2.multiply(bg, bg), wts) + np.float32(1e-12)
+        ff = cv2.transform(cv2.multiply(img, img), wts)
+        alpha = fb / bb
+        cd2 = ff - fb * alpha  # |f - alpha b|^2 in noise units
+        # Chromaticity kept: within noise (4 sigma) or within 4 % of the shaded colour.
+        chroma_ok = (cd2 <= 16.0) | (cd2 <= np.float32(0.04**2) * (alpha * alpha) * bb)
+        shadow = (alpha >= self.shadow_ratio) & (alpha <= 1.0) & chroma_ok
+        return z, shadow
+
+    def _threshold(self, z: np.ndarray) -> float:
+        """Midpoint between background and typical object contrast (noise units)."""
+        t_min = self.min_noise_threshold
+        if z.size == 0 or float(z.max()) <= t_min:
+            return float("inf")
+        t = max(_otsu(z), t_min)
+        for _ in range(8):
+            above = z[z > t]
+            if above.size == 0:
+                break
+            t_new = max(0.5 * float(np.median(above)), t_min)
+            if abs(t_new - t) <= 1e-3 * t:
+                t = t_new
+                break
+            t = t_new
+        return t
+
+    def segment(self, frame: np.ndarray, *, name: str | None = None) -> Segmentation:
+        """Segment one frame.
+
+        Args:
+            frame: ``uint8 (H, W, 3)`` RGB (or ``(H, W)`` grayscale), ``H, W >= 8``.
+            name: how to call the frame in error messages (e.g. its file name).
+
+        Returns:
+            A :class:`Segmentation`.
+
+        Raises:
+            InputError: no object found, or the "object" covers nearly the whole image.
+            TypeError / ValueError: ``frame`` is not a uint8 image.
+        """
+        if not isinstance(frame, np.ndarray):
+            raise TypeError(f"frame: expected a numpy array, got {type(frame).__name__}")
+        if frame.dtype != np.uint8:
+            raise TypeError(f"frame: expected dtype uint8, got {frame.dtype}")
+        if frame.ndim == 2:
+            frame = np.repeat(frame[:, :, None], 3, axis=2)
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.shape[0] < 8 or frame.shape[1] < 8:
+            raise ValueError(f"frame: expected shape (H, W, 3) with H, W >= 8, got {frame.shape}")
+        h, w = frame.shape[:2]
+        what = f"frame {name}" if name else "the frame"
+        self._prepare(h, w)
+        img = np.ascontiguousarray(frame).astype(np.float32) * np.float32(1.0 / 255.0)
+
+        if self._coef is None:
+            # New scene: fit the border band, then refine twice on classified background.
+            self._noise_floor = np.maximum(self._diff_noise(img), 1.0 / 255.0).astype(np.float32)
+            step, a = self._grids["fine"]
+            fine_img = np.ascontiguousarray(img[::step, ::step])
+            fine = fine_img.reshape(-1, 3)
+            border = self._fine_border
+            coef, scale = self._robust_fit(a[border], fine[border])
+            self._coef, self._noise = coef, np.maximum(scale, self._noise_floor)
+            for _ in range(2):
+                bg = self._eval(self._coef, step)
+                z, sh = self._distance(fine_img, bg, self._noise)
+                t = self._threshold(z[~sh])
+                if not np.isfinite(t):
+                    break
+                self._refit("fine", fine_img, bg, z, (z > t) & ~sh, t)
+        result = self._full(img, what)
+        # Refit the model on this frame's background, for the next frame (and for this
+        # one again if the background changed noticeably, e.g. a lighting change).
+        step = self._grids["fit"][0]
+        change = self._refit(
+            "fit",
+            np.ascontiguousarray(img[::step, ::step]),
+            np.ascontiguousarray(result.seg.background[::step, ::step]),
+            np.ascontiguousarray(result.z[::step, ::step]),
+            np.ascontiguousarray(result.dilated[::step, ::step]),
+            result.t_mid,
+        )
+        if change > 1.0:
+            result = self._full(img, what)
+        return result.seg
+
+    def _refit(self, grid: str, img_g, bg_g, z_g, fg_g, t: float) -> float:
+        """Refit the background on grid pixels away from ``fg_g``; returns the largest
+        change of the model on the grid, in noise units."""
+        a = self._grids[grid][1]
+        y = img_g.reshape(-1, 3)
+        # Exclude a margin around the object (blurred edges, shadow cores).
+        excl = cv2.dilate(fg_g.astype(np.uint8), self._kernel5).ravel().astype(bool)
+        out = np.flatnonzero(~excl)
+        bg_pix = out[z_g.ravel()[out] < max(3.0, 0.5 * t)]
+        if len(bg_pix) < max(50, 4 * a.shape[1]):
+            return 0.0
+        coef, _ = self._robust_fit(a[bg_pix], y[bg_pix], iters=2)
+        _, mad = self._mad(y[out] - a[out] @ coef)
+        change = float(np.abs(a @ coef - bg_g.reshape(-1, 3)).max() / self._noise.min())
+        self._coef = coef
+        self._noise = np.maximum(mad, self._noise_floor).astype(np.float32)
+        return change
+
+    def _full(self, img: np.ndarray, what: str) -> _Full:
+        h, w = img.shape[:2]
+        n_pix = h * w
+        bg = self._eval(self._coef)
+        z, shadow = self._distance(img, bg, self._noise)
+        step = self._grids["fine"][0]
+        t_mid = self._threshold(z[::step, ::step][~shadow[::step, ::step]])
+        if not np.isfinite(t_mid):
+            raise InputError(f"no object found in {what}: nothing differs from the background")
+        t_low = max(self.min_noise_threshold, 0.5 * t_mid)
+        coarse = ((z > t_low) & ~shadow).astype(np.uint8)
+        coarse = cv2.morphologyEx(coarse, cv2.MORPH_OPEN, self._kernel3)
+        coarse, big = _keep_components(coarse, self.keep_ratio)
+        if big < max(4, self.min_area * n_pix):
+            raise InputError(
+                f"no object found in {what}: the largest region that differs from the "
+                f"background has {big} pixels (expected at least {self.min_area:.2%} of the image)"
+            )
+        if self.fill_holes:
+            coarse = _fill_holes(coarse)
+        core = cv2.erode(coarse, self._kernel5)
+        if not core.any():
+            core = coarse
+        n_core = int(cv2.countNonZero(core))
+        level_glob = float(np.median(z[core.astype(bool)]))
+        lev_min = np.float32(self.min_noise_threshold)
+        # Score = z / local object contrast, computed in the object's bounding box; far
+        # from the object the global contrast is used.
+        score = z * np.float32(1.0 / max(level_glob, self.min_noise_threshold))
+        sig = max(3.0, 0.05 * np.sqrt(float(n_core)))
+        bx, by, bw, bh = cv2.boundingRect(coarse)
+        m = int(np.ceil(3 * sig)) + 3
+        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        zc = z[y0:y1, x0:x1]
+        core_f = core[y0:y1, x0:x1].astype(np.float32)
+        num = cv2.GaussianBlur(cv2.multiply(zc, core_f), (0, 0), sig)
+        den = cv2.GaussianBlur(core_f, (0, 0), sig)
+        eps = np.float32(1e-2)
+        level = (num + eps * np.float32(level_glob)) / (den + eps)
+        score[y0:y1, x0:x1] = zc / np.maximum(level, lev_min)
+        np.clip(score, 0.0, 1.0, out=score)
+        np.putmask(score, shadow & (score > 0.45), np.float32(0.45))
+        region = cv2.dilate(coarse, self._kernel5)
+        mask = (((score > 0.5) & (region > 0)) | (core > 0)).astype(np.uint8)
+        mask, big = _keep_components(mask, self.keep_ratio)
+        if self.fill_holes:
+            mask = _fill_holes(mask)
+        frac = float(cv2.countNonZero(mask)) / n_pix
+        if frac > self.max_area:
+            raise InputError(
+                f"cannot separate the object from the background in {what}: the object would "
+                f"cover {frac:.0%} of the image (expected at most {self.max_area:.0%})"
+            )
+        seg = Segmentation(
+            mask=mask.astype(bool),
+            score=score,
+            background=bg,
+            noise=self._noise.copy(),
+            threshold=float(t_low),
+        )
+        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5))
+
+    def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
+        """Segment one frame; returns the ``bool (H, W)`` mask (see :meth:`segment`)."""
+        return self.segment(frame, name=name).mask
+
+
+def segment_foreground(frame: np.ndarray, *, name: str | None = None, **options) -> np.ndarray:
+    """Silhouette of the object in one frame, without a user mask.
+
+    Args:
+        frame: ``uint8 (H, W, 3)`` RGB (or ``(H, W)`` grayscale).
+        name: how to call the frame in error messages.
+        **options: keyword options of :class:`Segmenter` (``degree``, ``shadow_ratio``,
+            ``keep_ratio``, ...).
+
+    Returns:
+        ``bool (H, W)`` mask, ``True`` on the object.
+
+    Raises:
+        InputError: no object found, or it covers nearly the whole image.
+    """
+    return Segmenter(**options).segment(frame, name=name).mask
+
+
+def foreground_score(frame: np.ndarray, *, name: str | None = None, **options) -> np.ndarray:
+    """Continuous foreground score of one frame: ``float32 (H, W)`` in ``[0, 1]``.
+
+    ``0.5`` lies on the object's edge (the middle of the blurred step between background
+    and object, whatever the local contrast), so the 0.5 level line is a sub-pixel
+    contour; see :func:`torch_artseg.io.contours.extract_contour`. Options and errors as
+    :func:`segment_foreground`.
+    """
+    return Segmenter(**options).segment(frame, name=name).score

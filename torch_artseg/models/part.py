@@ -1,0 +1,403 @@
+"""The deformable part model ``x = c + R (T(e(u; a); b) + d(u))`` (seed §2, DESIGN.md §1).
+
+Functional core (:func:`part_points`) plus the :class:`PartModel` ``nn.Module``
+that holds the parameters. Parameters are grouped in typed containers:
+
+- :class:`Pose`: ``translation (B, d)``; ``rotation`` an angle ``(B,)`` in
+  radians (2D) or a unit quaternion ``(B, 4)`` wxyz (3D).
+- :class:`Shape`: superellipse / superquadric ``a0`` (scale), ``a1`` (semi-axis
+  along x, minor), ``a2`` (semi-axis along y, the major axis that bends),
+  ``a3`` (z, 3D only), ``eps`` squareness ``(B,)`` (2D) or ``(B, 2)`` (3D).
+- :class:`GlobalDeformation`: ``taper (B,)`` and the piecewise bending
+  ``b0`` (curvature), ``b1 <= b2`` (bending zone along y, model units).
+- ``local``: FEM nodal dofs, ``(B, n_nodes, 2, 2)`` in 2D (see
+  :class:`~torch_artseg.models.fem.ContourFEM`) or ``(B, nu, nv, 4, 3)`` in 3D.
+
+Model coordinates: 2D ``u (..., N)`` in ``[-pi, pi)``; 3D ``uv (..., N, 2)``
+with latitude ``u in [-pi/2, pi/2]`` and longitude ``v in [-pi, pi)``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import check_finite, check_floating, check_positive, check_shape
+from ..geometry.deformations import bending_zone, check_bending_params, piecewise_bend, taper
+from ..geometry.primitives import superellipse, superquadric
+from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
+from .fem import ContourFEM, GridFEM
+
+__all__ = [
+    "Pose",
+    "Shape",
+    "GlobalDeformation",
+    "PartParams",
+    "SampledModel",
+    "part_points",
+    "part_primitive",
+    "validate_params",
+    "PartModel",
+    "contour_u",
+]
+
+
+class Pose(NamedTuple):
+    """Rigid pose: ``translation (B, d)``; ``rotation (B,)`` radians (2D) or ``(B, 4)`` wxyz (3D)."""
+
+    translation: Tensor
+    rotation: Tensor
+
+
+class Shape(NamedTuple):
+    """Primitive: ``a0, a1, a2 (B,)``; ``a3 (B,)`` or None in 2D; ``eps (B,)`` (2D) / ``(B, 2)`` (3D)."""
+
+    a0: Tensor
+    a1: Tensor
+    a2: Tensor
+    a3: Tensor | None
+    eps: Tensor
+
+
+class GlobalDeformation(NamedTuple):
+    """Tapering ``taper (B,)`` and piecewise bending ``b0, b1, b2 (B,)``."""
+
+    taper: Tensor
+    b0: Tensor
+    b1: Tensor
+    b2: Tensor
+
+
+class PartParams(NamedTuple):
+    """All parameters of a batch of part models."""
+
+    pose: Pose
+    shape: Shape
+    deformation: GlobalDeformation
+    local: Tensor | None
+
+    @property
+    def dim(self) -> int:
+        return self.pose.translation.shape[-1]
+
+    def rotation_matrix(self) -> Tensor:
+        """``(B, d, d)`` rotation matrices of the model frames."""
+        if self.dim == 2:
+            return angle_to_matrix(self.pose.rotation)
+        return quaternion_to_matrix(self.pose.rotation)
+
+    def half_length(self) -> Tensor:
+        """``(B,)`` half-length along the major axis, ``a0 a2``."""
+        return self.shape.a0 * self.shape.a2
+
+    def bending_angle(self) -> Tensor:
+        """``(B,)`` total bending angle ``b0 (b2 - b1)``, radians."""
+        d = self.deformation
+        return d.b0 * (d.b2 - d.b1)
+
+    def detach(self) -> "PartParams":
+        """A copy detached from autograd."""
+        return _map(self, lambda t: t.detach().clone())
+
+    def select(self, index) -> "PartParams":
+        """Index the batch dimension (int, slice, bool mask or long tensor)."""
+        return _map(self, lambda t: t[index])
+
+
+def _map(p: PartParams, fn) -> PartParams:
+    def m(t):
+        return None if t is None else fn(t)
+
+    return PartParams(
+        Pose(m(p.pose.translation), m(p.pose.rotation)),
+        Shape(m(p.shape.a0), m(p.shape.a1), m(p.shape.a2), m(p.shape.a3), m(p.shape.eps)),
+        GlobalDeformation(*(m(t) for t in p.deformation)),
+        m(p.local),
+    )
+
+
+class SampledModel(NamedTuple):
+    """Points sampled on a batch of models.
+
+    points: ``(B, N, d)`` world points; normals: ``(B, N, d)`` outward unit
+    normals; u: ``(N,)`` (2D) or ``(N, 2)`` (3D) model coordinates; zone:
+    ``(B, N)`` int64 (0 fixed, 1 bending, 2 relocation); model_y: ``(B, N)``
+    undeformed major-axis coordinate.
+    """
+
+    points: Tensor
+    normals: Tensor
+    u: Tensor
+    zone: Tensor
+    model_y: Tensor
+
+
+def validate_params(p: PartParams) -> None:
+    """Raise clear errors for inconsistent shapes, non-finite or out-of-range values."""
+    t = p.pose.translation
+    check_floating(t, "translation")
+    check_shape(t, ("B", (2, 3)), "translation")
+    B, d = t.shape
+    if d == 2:
+        check_shape(p.pose.rotation, (B,), "rotation (2D angle)")
+        check_shape(p.shape.eps, (B,), "eps")
+    else:
+        check_shape(p.pose.rotation, (B, 4), "rotation (3D quaternion wxyz)")
+        check_shape(p.shape.eps, (B, 2), "eps")
+        if p.shape.a3 is None:
+            raise ValueError("a3: expected a (B,) tensor for a 3D model, got None")
+    names = {"a0": p.shape.a0, "a1": p.shape.a1, "a2": p.shape.a2}
+    if d == 3:
+        names["a3"] = p.shape.a3
+    for name, v in names.items():
+        check_shape(v, (B,), name)
+        check_finite(v, name)
+        check_positive(v, name)
+    check_finite(p.shape.eps, "eps")
+    check_positive(p.shape.eps, "eps")
+    for name, v in zip(GlobalDeformation._fields, p.deformation):
+        check_shape(v, (B,), name)
+    check_bending_params(p.deformation.b0, p.deformation.b1, p.deformation.b2)
+    for name, v in (("translation", t), ("rotation", p.pose.rotation), ("taper", p.deformation.taper)):
+        check_finite(v, name)
+    if p.local is not None:
+        check_finite(p.local, "local")
+        if p.local.shape[0] != B or p.local.shape[-1] != d:
+            raise ValueError(f"local: expected shape (B={B}, ..., {d}), got {tuple(p.local.shape)}")
+
+
+def part_primitive(p: PartParams, u: Tensor) -> Tensor:
+    """Undeformed primitive points ``e(u)`` in the model frame, ``(B, N, d)``."""
+    s = p.shape
+    B = s.a0.shape[0]
+    if p.dim == 2:
+        uu = u.expand(B, *u.shape[-1:]) if u.dim() == 1 else u
+        return superellipse(uu, s.a0, s.a1, s.a2, s.eps)
+    uv = u.expand(B, *u.shape[-2:]) if u.dim() == 2 else u
+    return superquadric(uv[..., 0], uv[..., 1], s.a0, s.a1, s.a2, s.a3, s.eps[..., 0], s.eps[..., 1])
+
+
+def _local(p: PartParams, u: Tensor, fem) -> Tensor | None:
+    if p.local is None or fem is None:
+        return None
+    B = p.local.shape[0]
+    if p.dim == 2:
+        uu = u.expand(B, *u.shape[-1:]) if u.dim() == 1 else u
+        return fem.displacement(p.local, uu)
+    uv = u.expand(B, *u.shape[-2:]) if u.dim() == 2 else u
+    return fem.displacement(p.local, uv[..., 0], uv[..., 1])
+
+
+def part_points(p: PartParams, u: Tensor, *, fem: ContourFEM | GridFEM | None = None,
+                frame: str = "world") -> Tensor:
+    """Model points ``x = c + R (T(e(u)) + d(u))``.
+
+    Args:
+        p: parameters of B models.
+        u: 2D: ``(N,)`` shared or ``(B, N)`` per-model contour parameters
+            (radians); 3D: ``(N, 2)`` or ``(B, N, 2)`` (u, v).
+        fem: the finite-element discretisation of ``p.local`` (needed when
+            ``p.local`` is not None).
+        frame: ``"world"`` (default) or ``"model"`` (skip ``c + R``).
+
+    Returns:
+        ``(B, N, d)`` points.
+    """
+    e = part_primitive(p, u)
+    g = p.deformation
+    s = taper(e, g.taper, p.half_length())
+    s = piecewise_bend(s, g.b0, g.b1, g.b2)
+    d = _local(p, u, fem)
+    if d is not None:
+        s = s + d
+    if frame == "model":
+        return s
+    R = p.rotation_matrix()
+    # x = c + R s, written as a broadcast product (faster than a tiny batched matmul)
+    return p.pose.translation.unsqueeze(-2) + (s.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)
+
+
+def _grid_uv(n: int | tuple[int, int], dtype, device) -> Tensor:
+    nu, nv = (n, 2 * n) if isinstance(n, int) else n
+    k = 1e-3
+    u = torch.linspace(-math.pi / 2 + k, math.pi / 2 - k, nu, dtype=dtype, device=device)
+    v = torch.arange(nv, dtype=dtype, device=device) * (2 * math.pi / nv) - math.pi
+    uu, vv = torch.meshgrid(u, v, indexing="ij")
+    return torch.stack([uu.reshape(-1), vv.reshape(-1)], -1)
+
+
+def contour_u(n: int, *, dtype=torch.float64, device=None) -> Tensor:
+    """``(n,)`` equally spaced contour parameters in ``[-pi, pi)``."""
+    return torch.arange(n, dtype=dtype, device=device) * (2 * math.pi / n) - math.pi
+
+
+class PartModel(nn.Module):
+    """A batch of B deformable part models (2D superellipse or 3D superquadric).
+
+    Args:
+        batch: number of models B.
+        dim: 2 (planar contours) or 3 (surfaces).
+        n_nodes: FEM nodes, ``int`` along the contour in 2D or ``(nu, nv)`` in
+            3D; ``0`` / ``None`` disables local deformations.
+        dtype, device: of the parameters.
+
+    Defaults: unit ellipse (``a0 = 1, a1 = 0.5, a2 = 1, eps = 1``), no
+    tapering, straight (``b0 = 0``), bending zone ``[-a2/3, a2/3]``, zero local
+    displacements. Use :meth:`from_params` to build from a :class:`PartParams`.
+    """
+
+    def __init__(self, batch: int = 1, *, dim: int = 2, n_nodes: int | tuple[int, int] | None = 16,
+                 dtype: torch.dtype = torch.float32, device=None) -> None:
+        super().__init__()
+        if dim not in (2, 3):
+            raise ValueError(f"dim: expected 2 or 3, got {dim}")
+        if batch < 1:
+            raise ValueError(f"batch: expected >= 1, got {batch}")
+        self.dim = dim
+        kw = dict(dtype=dtype, device=device)
+        B = batch
+        self.translation = nn.Parameter(torch.zeros(B, dim, **kw))
+        if dim == 2:
+            self.rotation = nn.Parameter(torch.zeros(B, **kw))
+            self.eps = nn.Parameter(torch.ones(B, **kw))
+        else:
+            self.rotation = nn.Parameter(torch.tensor([1.0, 0, 0, 0], **kw).repeat(B, 1))
+            self.eps = nn.Parameter(torch.ones(B, 2, **kw))
+        self.a0 = nn.Parameter(torch.ones(B, **kw))
+        self.a1 = nn.Parameter(torch.full((B,), 0.5, **kw))
+        self.a2 = nn.Parameter(torch.ones(B, **kw))
+        self.a3 = nn.Parameter(torch.full((B,), 0.5, **kw)) if dim == 3 else None
+        self.taper = nn.Parameter(torch.zeros(B, **kw))
+        self.b0 = nn.Parameter(torch.zeros(B, **kw))
+        self.b1 = nn.Parameter(torch.full((B,), -1.0 / 3.0, **kw))
+        self.b2 = nn.Parameter(torch.full((B,), 1.0 / 3.0, **kw))
+        if n_nodes:
+            if dim == 2:
+                self.fem = ContourFEM(int(n_nodes))
+                self.local = nn.Parameter(torch.zeros(B, int(n_nodes), 2, 2, **kw))
+            else:
+                nu, nv = n_nodes if not isinstance(n_nodes, int) else (n_nodes, 2 * n_nodes)
+                self.fem = GridFEM(nu, nv)
+                self.local = nn.Parameter(torch.zeros(B, nu, nv, 4, 3, **kw))
+        else:
+            self.fem = None
+            self.local = None
+
+    # -- typed views -------------------------------------------------------
+    @property
+    def params(self) -> PartParams:
+        """The live parameters (autograd-connected) as a :class:`PartParams`."""
+        return PartParams(
+            Pose(self.translation, self.rotation),
+            Shape(self.a0, self.a1, self.a2, self.a3, self.eps),
+            GlobalDeformation(self.taper, self.b0, self.b1, self.b2),
+            self.local,
+        )
+
+    @property
+    def batch_size(self) -> int:
+        return self.translation.shape[0]
+
+    @torch.no_grad()
+    def set_params(self, p: PartParams) -> "PartModel":
+        """Copy values from ``p`` (same batch size and dim) into the parameters."""
+        validate_params(p)
+        own = self.params
+        pairs = [(own.pose.translation, p.pose.translation), (own.pose.rotation, p.pose.rotation)]
+        pairs += list(zip([t for t in own.shape if t is not None], [t for t in p.shape if t is not None]))
+        pairs += list(zip(own.deformation, p.deformation))
+        if own.local is not None and p.local is not None:
+            pairs.append((own.local, p.local))
+        elif own.local is not None:
+            own.local.zero_()
+        for dst, src in pairs:
+            if dst.shape != src.shape:
+                raise ValueError(f"set_params: expected shape {tuple(dst.shape)}, got {tuple(src.shape)}")
+            dst.copy_(src)
+        return self
+
+    @classmethod
+    def from_params(cls, p: PartParams, *, n_nodes: int | tuple[int, int] | None = None) -> "PartModel":
+        """Build a model holding copies of ``p``; ``n_nodes`` defaults to that of ``p.local``."""
+        validate_params(p)
+        d = p.dim
+        if n_nodes is None and p.local is not None:
+            n_nodes = p.local.shape[1] if d == 2 else tuple(p.local.shape[1:3])
+        t = p.pose.translation
+        m = cls(t.shape[0], dim=d, n_nodes=n_nodes, dtype=t.dtype, device=t.device)
+        return m.set_params(p)
+
+    # -- evaluation ----------------------------------------------------------
+    def forward(self, u: Tensor) -> Tensor:
+        """World points ``(B, N, d)`` at model coordinates ``u`` (see :func:`part_points`)."""
+        return part_points(self.params, u, fem=self.fem)
+
+    def sample(self, n: int | tuple[int, int] = 128, *, with_normals: bool = True) -> SampledModel:
+        """Sample every model at shared model coordinates.
+
+        Args:
+            n: 2D: number of contour points (equally spaced in u); 3D: ``nu``
+                (``nv = 2 nu``) or ``(nu, nv)``.
+
+        Returns:
+            :class:`SampledModel` with points ``(B, N, d)``, outward normals,
+            ``u``, zones and the undeformed major-axis coordinate.
+        """
+        p = self.params
+        dtype, device = self.translation.dtype, self.translation.device
+        if self.dim == 2:
+            u = contour_u(int(n), dtype=dtype, device=device)
+        else:
+            u = _grid_uv(n, dtype, device)
+        pts = self(u)
+        model_y = part_primitive(p, u)[..., 1]
+        zone = bending_zone(model_y, p.deformation.b1, p.deformation.b2)
+        normals = self._normals(u, n) if with_normals else torch.zeros_like(pts)
+        return SampledModel(pts, normals, u, zone, model_y)
+
+    def _normals(self, u: Tensor, n) -> Tensor:
+        if self.dim == 2:
+            h = 1e-4 * 2 * math.pi / u.shape[0]
+            t = self(u + h) - self(u - h)
+            nrm = torch.stack([t[..., 1], -t[..., 0]], -1)
+        else:
+            h = 1e-4
+            du = torch.tensor([h, 0.0], dtype=u.dtype, device=u.device)
+            dv = torch.tensor([0.0, h], dtype=u.dtype, device=u.device)
+            tu = self(u + du) - self(u - du)
+            tv = self(u + dv) - self(u - dv)
+            nrm = torch.linalg.cross(tv, tu)
+        return nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(nrm.dtype).tiny)
+
+    def zone(self, u: Tensor) -> Tensor:
+        """Zone ``(B, N)`` (0 fixed, 1 bending, 2 relocation) of the model points at ``u``."""
+        p = self.params
+        y = part_primitive(p, u)[..., 1]
+        return bending_zone(y, p.deformation.b1, p.deformation.b2)
+
+    def deformation_energy(self, *, w0: float = 1e-2, w1: float = 1.0) -> Tensor:
+        """``(B,)`` thin-plate-under-tension energy ``1/2 q_d^T K q_d`` of the local dofs."""
+        if self.local is None:
+            return torch.zeros_like(self.a0)
+        return self.fem.energy(self.local, w0=w0, w1=w1)
+
+    @torch.no_grad()
+    def project_(self) -> None:
+        """Project parameters back into their valid ranges (in place).
+
+        Sizes and squareness stay positive, quaternions unit, ``b1 <= b2``
+        inside the part, ``|taper| < 0.9``. Called by the fitter after each step.
+        """
+        for a in (self.a0, self.a1, self.a2, self.a3):
+            if a is not None:
+                a.clamp_(min=1e-6)
+        self.eps.clamp_(0.1, 2.0)
+        self.taper.clamp_(-0.9, 0.9)
+        L = self.a0 * self.a2
+        self.b1.copy_(torch.maximum(torch.minimum(self.b1, L), -L))
+        self.b2.copy_(torch.maximum(torch.minimum(self.b2, L), self.b1))
+        if self.dim == 3:
+            self.rotation.copy_(normalize_quaternion(self.rotation))
