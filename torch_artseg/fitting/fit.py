@@ -162,9 +162,20 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
         rot, a1, a3 = matrix_to_quaternion(R), ext[..., 1], ext[..., 0]
         eps = torch.stack([0.6 * one, 0.6 * one], -1)
     del big
+    b0 = zero.clone()
+    if d == 2:
+        # curvature from a parabola x = c0 + c1 y + c2 y^2 through the data in
+        # the principal frame: a constant-curvature bend gives x ~ b0 y^2 / 2
+        ex = torch.stack([torch.cos(angle), torch.sin(angle)], -1)  # model x axis in the world
+        xm, ym = (X * ex.unsqueeze(1)).sum(-1), (X * major.unsqueeze(1)).sum(-1)
+        A = torch.stack([torch.ones_like(ym), ym, ym * ym], -1) * w
+        rhs = xm.unsqueeze(-1) * w
+        G = A.transpose(1, 2) @ A + 1e-9 * torch.eye(3, dtype=A.dtype, device=A.device)
+        c2 = torch.linalg.solve(G, A.transpose(1, 2) @ rhs)[:, 2, 0]
+        b0 = torch.maximum(torch.minimum(2.0 * c2, 1.0 / a2), -1.0 / a2)
     return PartParams(
         Pose(c, rot), Shape(one, a1, a2, a3, eps),
-        GlobalDeformation(zero.clone(), zero.clone(), -bend_zone * a2, bend_zone * a2), None)
+        GlobalDeformation(zero.clone(), b0, -bend_zone * a2, bend_zone * a2), None)
 
 
 def _samples_u(model: PartModel, n: int) -> Tensor:
