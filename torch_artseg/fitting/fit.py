@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 import torch.autograd.forward_ad as fwAD
@@ -250,7 +250,9 @@ def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = 
 
 
 def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,
-              local: bool = False, options: FitOptions = FitOptions(), log: bool = False) -> FitResult:
+              local: bool = False, options: FitOptions = FitOptions(), log: bool = False,
+              extra_energy: Callable[[PartModel], Tensor] | None = None,
+              fixed: dict[str, Tensor] | None = None) -> FitResult:
     """Fit an existing (warm-started) model batch to data in place.
 
     Args:
@@ -259,6 +261,11 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         local: also fit the local deformations after the global stage.
         options: :class:`FitOptions`.
         log: record a :class:`FitHistory`.
+        extra_energy: optional callable ``model -> (B,)`` adding energies to the
+            items (e.g. point-to-point joint constraints between items); it is
+            minimised together with the data and deformation energies.
+        fixed: optional ``{parameter name: (B,) bool}``: items whose named global
+            parameter is held at its current value (e.g. the shape of a rigid part).
 
     Returns:
         :class:`FitResult`.
@@ -303,6 +310,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
         else:
             ke = torch.zeros_like(de)
+        if extra_energy is not None:
+            ke = ke + extra_energy(model)
         return de, ke, samples
 
     for stage, stage_names in stages:
@@ -317,11 +326,29 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         opt = PhysicsOptimizer(groups, dt=0.5, grow=2.0, dt_max=1.0, rtol=o.rtol, patience=2, project=model.project_)
         include_local = stage == "local"
 
+        # flat indices (per item) of held parameters in the global group
+        hold = None
+        if fixed:
+            cols, k = [], 0
+            for n in glob:
+                size = getattr(model, n)[0].numel()
+                f = fixed.get(n)
+                f = torch.zeros(B, dtype=torch.bool, device=points.device) if f is None else f
+                cols.append(f.reshape(B, 1).expand(B, size))
+                k += size
+            hold = torch.cat(cols, -1)
+
         def closure():
             opt.zero_grad(set_to_none=False)
             de, ke, _ = energies(include_local)
             e = de + ke
             e.sum().backward()
+            if fixed:
+                with torch.no_grad():
+                    for n, f in fixed.items():
+                        q = getattr(model, n)
+                        if q.grad is not None and n in glob:
+                            q.grad[f] = 0.0
             return e.detach()
 
         for it in range(o.max_iter):
@@ -344,7 +371,12 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                     hl = model.params.half_length().detach()
                     floor = torch.cat([_damping_floor(n, n_data, hl).unsqueeze(-1).expand(B, getattr(model, n)[0].numel())
                                        for n in glob], -1)
-                    opt.param_groups[0]["damping"] = D + torch.diag_embed(floor)
+                    D = D + torch.diag_embed(floor)
+                    if hold is not None:
+                        # decouple held entries: zero their rows/columns, unit diagonal
+                        keep = (~hold).to(D.dtype)
+                        D = D * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(hold.to(D.dtype))
+                    opt.param_groups[0]["damping"] = D
                     if include_local:
                         d = _local_diag(model, u_corr, w)
                         K = model.fem.stiffness(w0=w0, w1=w1, dtype=d.dtype, device=d.device).diagonal()

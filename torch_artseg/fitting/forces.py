@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_finite, check_floating, check_shape
+from .._checks import check_finite, check_floating, check_positive, check_shape
 from .correspondence import closest_points
 
 __all__ = ["robust_rho", "data_energy", "DataForceLoss"]
@@ -30,7 +30,9 @@ def robust_rho(sq: Tensor, *, kind: str | None, scale: Tensor | float) -> Tensor
     """
     if kind is None:
         return sq
-    c2 = torch.as_tensor(scale, dtype=sq.dtype, device=sq.device) ** 2
+    c = torch.as_tensor(scale, dtype=sq.dtype, device=sq.device)
+    check_positive(c, "robust_scale")
+    c2 = c ** 2
     if kind == "cauchy":
         return c2 * torch.log1p(sq / c2)
     if kind == "huber":
@@ -42,32 +44,47 @@ def robust_rho(sq: Tensor, *, kind: str | None, scale: Tensor | float) -> Tensor
 
 def data_energy(data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
                 weights: Tensor | None = None, robust: str | None = None,
-                robust_scale: Tensor | float = 1.0, closed: bool = True) -> Tensor:
+                robust_scale: Tensor | float = 1.0, closed: bool = True,
+                index: Tensor | None = None) -> Tensor:
     """Per-item data energy ``1/2 sum_i m_i w_i rho(|d_i - x_i|^2)``.
 
     Args:
-        data: ``(B, N, d)`` data points (ragged data: pad and pass ``mask``).
+        data: ``(B, N, d)`` data points (ragged data: pad and pass ``mask``;
+            padded entries may hold any value, NaN included).
         samples: ``(B, M, d)`` model samples (closed polyline when ``closed``).
         mask: ``(B, N)`` bool, False for padding.
         weights: ``(B, N)`` non-negative force weights (e.g. fuzzy weights).
-        robust, robust_scale: see :func:`robust_rho`.
+        robust, robust_scale: see :func:`robust_rho`; a tensor scale is
+            per item, ``(B,)``.
         closed: refine correspondences onto the polyline (2D contours).
+        index: optional ``(B, N)`` int64 fixed correspondences, see
+            :func:`~torch_artseg.fitting.correspondence.closest_points`.
 
     Returns:
         ``(B,)`` energies, differentiable w.r.t. ``data`` and ``samples``.
     """
     check_floating(data, "data")
-    check_finite(data if mask is None else data.masked_fill(~mask.unsqueeze(-1), 0.0), "data")
-    corr = closest_points(data, samples, closed=closed)
-    sq = (data - corr.point).square().sum(-1)
+    check_shape(data, ("B", "N", (2, 3)), "data")
+    if robust not in _ROBUST:
+        raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
+    if mask is not None:
+        check_shape(mask, tuple(data.shape[:2]), "mask")
+        if mask.dtype != torch.bool:
+            raise TypeError(f"mask: expected dtype torch.bool, got {mask.dtype}")
+        data = torch.where(mask.unsqueeze(-1), data, torch.zeros_like(data))
+    check_finite(data, "data")
+    if weights is not None:
+        check_shape(weights, tuple(data.shape[:2]), "weights")
+        check_finite(weights, "weights")
+        if bool((weights < 0).any()):
+            raise ValueError(f"weights: expected values >= 0, got minimum {float(weights.min()):.6g}")
+    corr = closest_points(data, samples, closed=closed, index=index)
+    sq = corr.sq_dist
     if robust is not None and not isinstance(robust_scale, (int, float)):
         robust_scale = torch.as_tensor(robust_scale).reshape(-1, *([1] * (sq.dim() - 1)))
     rho = robust_rho(sq, kind=robust, scale=robust_scale)
-    w = torch.ones_like(rho) if weights is None else weights
-    if weights is not None:
-        check_shape(weights, tuple(sq.shape), "weights")
+    w = torch.ones_like(rho) if weights is None else weights.to(rho.dtype)
     if mask is not None:
-        check_shape(mask, tuple(sq.shape), "mask")
         w = w * mask.to(w.dtype)
     return 0.5 * (w * rho).sum(-1)
 

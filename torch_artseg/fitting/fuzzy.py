@@ -32,28 +32,45 @@ def fuzzy_weights(sq_dist: Tensor, *, fuzzifier: float = 2.0, mask: Tensor | Non
             its nearest point on model j.
         fuzzifier: ``m > 1``; 2 is the seed's energy (default). As ``m -> 1``
             the weights harden towards the nearest model; larger ``m`` is fuzzier.
-        mask: optional ``(..., N, M)`` bool, False where datum i may not pull
-            model j (weight 0). Every datum needs at least one allowed model.
+        mask: keyword-only, optional ``(..., N, M)`` bool, False where datum i
+            may not pull model j (weight 0; that entry of ``sq_dist`` is
+            ignored and may be inf). Every datum needs at least one allowed model.
 
     Returns:
-        ``(..., N, M)`` weights in [0, 1] summing to 1 over M. A zero distance
-        gives a one-hot weight (ties share equally); huge distances are stable.
+        ``(..., N, M)`` weights in [0, 1] summing to 1 over M, dtype and
+        device of ``sq_dist``, differentiable where all distances are > 0. A
+        zero distance gives an exactly one-hot weight (several zeros share
+        equally); huge distances (up to the dtype's max) are stable.
     """
     check_shape(sq_dist, ("*", "N", "M"), "sq_dist")
     check_floating(sq_dist, "sq_dist")
+    if not fuzzifier > 1.0:
+        raise ValueError(f"fuzzifier: expected a value > 1, got {fuzzifier}")
+    if mask is not None:
+        check_shape(mask, tuple(sq_dist.shape), "mask")
+        if mask.dtype != torch.bool:
+            raise TypeError(f"mask: expected dtype torch.bool, got {mask.dtype}")
+        if bool((~mask.any(dim=-1)).any()):
+            raise ValueError("mask: expected every datum to have at least one allowed model")
+        # disallowed entries may hold anything (e.g. inf for "no model point")
+        sq_dist = sq_dist.masked_fill(~mask, 1.0)
     check_finite(sq_dist, "sq_dist")
     if bool((sq_dist < 0).any()):
         raise ValueError(f"sq_dist: expected values >= 0, got minimum {float(sq_dist.min()):.6g}")
-    if not fuzzifier > 1.0:
-        raise ValueError(f"fuzzifier: expected a value > 1, got {fuzzifier}")
     tiny = torch.finfo(sq_dist.dtype).tiny
     logits = -torch.log(sq_dist.clamp_min(tiny)) / (fuzzifier - 1.0)
     if mask is not None:
-        check_shape(mask, tuple(sq_dist.shape), "mask")
-        if bool((~mask.any(dim=-1)).any()):
-            raise ValueError("mask: expected every datum to have at least one allowed model")
         logits = logits.masked_fill(~mask, float("-inf"))
-    return torch.softmax(logits, dim=-1)
+    w = torch.softmax(logits, dim=-1)
+    # a datum lying on a model (zero distance) belongs to it alone; exact ties share
+    zero = sq_dist == 0
+    if mask is not None:
+        zero = zero & mask
+    if bool(zero.any()):
+        hit = zero.any(dim=-1, keepdim=True)
+        onehot = zero.to(w.dtype) / zero.sum(-1, keepdim=True).clamp_min(1).to(w.dtype)
+        w = torch.where(hit, onehot, w)
+    return w
 
 
 class FuzzyWeights(nn.Module):

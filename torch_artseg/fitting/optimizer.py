@@ -53,13 +53,19 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         params: parameters or groups.
         dt: initial time step (default 1.0); kept per item.
         adaptive: undo energy-increasing steps per item and halve ``dt``;
-            grow ``dt`` by ``grow`` on success (default True).
+            grow ``dt`` by ``grow`` on success (default True). With False,
+            ``dt`` stays fixed and every finite step is accepted (plain
+            explicit Euler; only non-finite steps are undone).
         grow, shrink: ``dt`` factors (defaults 1.25 and 0.5).
-        dt_min, dt_max: bounds on ``dt`` (defaults 1e-8 and 1e3).
-        rtol, patience: an item is *converged* when its energy decreased by
-            less than ``rtol`` relative (plus ``atol``) for ``patience``
-            consecutive accepted steps (defaults 1e-5, 3, atol 1e-12); converged
-            items are frozen. ``converged`` and ``dt`` are exposed as tensors.
+        dt_min, dt_max: bounds on ``dt`` (defaults 1e-8 and 1e3); an adaptive
+            item whose step is still rejected at ``dt_min`` is marked converged.
+        rtol, atol, patience: an item is *converged* after ``patience``
+            consecutive quiet steps (defaults 1e-5, 1e-12, 3): an accepted step
+            after which the preconditioned decrement ``g^T D^-1 g`` (the energy
+            a unit step would remove) is at most ``rtol |E| + atol``, or a
+            rejected step whose energy change is within that tolerance.
+            Converged items are frozen. ``converged``, ``accepted`` and ``dt``
+            are exposed as ``(B,)`` tensors.
         project: optional callable applied in place to the proposed parameters
             before they are evaluated (constraints such as positive sizes), so
             that accepted energies are those of feasible parameters.
@@ -139,14 +145,21 @@ class PhysicsOptimizer(torch.optim.Optimizer):
                 if p.grad is not None and "g0" in st:
                     st["g0"] = torch.where(okv, p.grad, st["g0"])
             e_new = torch.where(ok, e1, E0)
+            tol = self.rtol * e_new.abs() + self.atol
             # dt-independent convergence test: the preconditioned decrement
             # g^T D^-1 g (the energy a unit step would remove) is small
-            rel = self._decrement(e_new.shape[0]) <= self.rtol * e_new.abs() + self.atol
-            self._quiet = torch.where(self.accepted & rel, self._quiet + 1,
+            rel = self._decrement(e_new.shape[0]) <= tol
+            # a rejected step whose energy change is within the tolerance also
+            # counts as quiet: the item is stationary to within rtol, e.g. where
+            # ``project`` clips the step (halving dt down to dt_min would only
+            # waste evaluations)
+            flat = active & ~ok & torch.isfinite(e1) & ((e1 - E0).abs() <= self.rtol * E0.abs() + self.atol)
+            self._quiet = torch.where((self.accepted & rel) | flat, self._quiet + 1,
                                       torch.where(self.accepted, torch.zeros_like(self._quiet), self._quiet))
-            self.dt = torch.where(self.accepted, self.dt * self.grow, self.dt * self.shrink)
-            self.dt = torch.where(active, self.dt.clamp(self.dt_min, self.dt_max), self.dt)
-            stuck = active & ~ok & (self.dt <= self.dt_min * 1.000001)
+            if self.adaptive:
+                self.dt = torch.where(self.accepted, self.dt * self.grow, self.dt * self.shrink)
+                self.dt = torch.where(active, self.dt.clamp(self.dt_min, self.dt_max), self.dt)
+            stuck = active & ~ok & (self.dt <= self.dt_min * 1.000001) if self.adaptive else torch.zeros_like(ok)
             self.converged = self.converged | (self._quiet >= self.patience) | stuck
             self._energy = e_new
         return e_new
@@ -157,7 +170,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         if not ps:
             return []
         D = g["damping"]
-        if g.get("matrix", False):
+        if g.get("matrix", False) and isinstance(D, Tensor):
             B = ps[0].shape[0]
             flat = torch.cat([self.state[p]["g0"].reshape(B, -1) for p in ps], -1)
             L, info = torch.linalg.cholesky_ex(D)
@@ -178,7 +191,9 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             for p, step in self._group_steps(g):
                 term = (self.state[p]["g0"] * step).reshape(B, -1).sum(-1)
                 dec = term if dec is None else dec + term
-        return torch.zeros(B) if dec is None else dec
+        if dec is None:
+            return torch.zeros(B, dtype=self.dt.dtype, device=self.dt.device)
+        return dec
 
     def _as_batch(self, e: Tensor) -> Tensor:
         if not isinstance(e, Tensor):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_floating, check_shape
+from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape, check_tensor
 
 __all__ = [
     "taper",
@@ -47,12 +47,32 @@ def safe_versinc(theta: Tensor) -> Tensor:
     t = torch.where(small, torch.ones_like(theta), theta)
     t2 = theta * theta
     series = theta / 2.0 - theta * t2 / 24.0 + theta * t2 * t2 / 720.0
-    return torch.where(small, series, (1.0 - torch.cos(t)) / t)
+    half = torch.sin(0.5 * t)
+    # 1 - cos t = 2 sin^2(t/2): no cancellation for small t
+    return torch.where(small, series, 2.0 * half * half / t)
 
 
 def _check_points(points: Tensor) -> None:
     check_shape(points, ("*", "N", (2, 3)), "points")
     check_floating(points, "points")
+
+
+def _check_batch_params(points: Tensor, params: dict[str, Tensor]) -> None:
+    """Per-batch parameters: tensors of the points' dtype/device whose shape broadcasts to ``points.shape[:-2]``."""
+    batch = tuple(points.shape[:-2])
+    for name, v in params.items():
+        check_tensor(v, name)
+        check_floating(v, name)
+    check_same_device_dtype(points, params, "points")
+    for name, v in params.items():
+        try:
+            ok = tuple(torch.broadcast_shapes(v.shape, batch)) == batch
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"{name}: expected a shape broadcastable to the points' batch shape {batch}, got {tuple(v.shape)}"
+            )
 
 
 def taper(points: Tensor, t: Tensor, half_length: Tensor) -> Tensor:
@@ -67,8 +87,14 @@ def taper(points: Tensor, t: Tensor, half_length: Tensor) -> Tensor:
 
     Returns:
         ``(..., N, 2|3)`` tapered points.
+
+    Raises:
+        TypeError / ValueError as :func:`piecewise_bend`; ValueError if
+        ``half_length <= 0``.
     """
     _check_points(points)
+    _check_batch_params(points, {"t": t, "half_length": half_length})
+    check_positive(half_length, "half_length")
     y = points[..., 1]
     scale = 1.0 + t.unsqueeze(-1) * y / half_length.unsqueeze(-1)
     out = points * scale.unsqueeze(-1)
@@ -90,17 +116,29 @@ def barr_bend(points: Tensor, k: Tensor, y0: Tensor, ymin: Tensor, ymax: Tensor)
 
     Returns:
         ``(..., N, 2|3)`` bent points; exact and with finite gradients at ``k = 0``.
+        Parameters must broadcast to ``points.shape[:-2]`` and share the points'
+        dtype/device (TypeError / ValueError otherwise).
     """
     _check_points(points)
+    _check_batch_params(points, {"k": k, "y0": y0, "ymin": ymin, "ymax": ymax})
+    return _bend(points, k, y0, ymin, ymax)
+
+
+def _bend(points: Tensor, k: Tensor, y0: Tensor, ymin: Tensor, ymax: Tensor) -> Tensor:
+    """:func:`barr_bend` without the input checks."""
     x, y = points[..., 0], points[..., 1]
     k, y0, lo, hi = (v.unsqueeze(-1) for v in (k, y0, ymin, ymax))
     yh = torch.minimum(torch.maximum(y, lo), hi)
     s = yh - y0
     theta = k * s
-    c, sn = torch.cos(theta), torch.sin(theta)
+    sn = torch.sin(theta)
+    vs = safe_versinc(theta)
+    cm1 = -theta * vs  # cos(theta) - 1, accurate for small theta
     rest = y - yh
-    big_x = c * x + s * safe_versinc(theta) + sn * rest
-    big_y = -sn * x + y0 + s * safe_sinc(theta) + c * rest
+    # written as point + displacement (y0 + s = yh, yh + rest = y), so that the
+    # map is bitwise the identity at k = 0: every displacement term is then 0
+    big_x = x + (cm1 * x + s * vs + sn * rest)
+    big_y = y + (-sn * x + s * (safe_sinc(theta) - 1.0) + cm1 * rest)
     return torch.cat([torch.stack([big_x, big_y], dim=-1), points[..., 2:]], dim=-1)
 
 
@@ -134,10 +172,18 @@ def piecewise_bend(points: Tensor, b0: Tensor, b1: Tensor, b2: Tensor) -> Tensor
 
     Returns:
         Bent points, same shape as ``points``.
+
+    Raises:
+        TypeError: non-tensor or non-floating inputs, or parameters whose
+            dtype/device differ from the points'.
+        ValueError: wrong shapes (points not ``(..., N, 2|3)``, parameters not
+            broadcastable to ``points.shape[:-2]``), non-finite parameters or
+            ``b1 > b2``.
     """
     _check_points(points)
+    _check_batch_params(points, {"b0": b0, "b1": b1, "b2": b2})
     check_bending_params(b0, b1, b2)
-    return barr_bend(points, b0, 0.5 * (b1 + b2), b1, b2)
+    return _bend(points, b0, 0.5 * (b1 + b2), b1, b2)
 
 
 def bending_zone(y: Tensor, b1: Tensor, b2: Tensor) -> Tensor:

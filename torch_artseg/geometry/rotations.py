@@ -25,6 +25,7 @@ def angle_to_matrix(angle: Tensor) -> Tensor:
 def matrix_to_angle(R: Tensor) -> Tensor:
     """Angle ``(...)`` in ``(-pi, pi]`` of 2D rotation matrices ``(..., 2, 2)``."""
     check_shape(R, ("*", 2, 2), "R")
+    check_floating(R, "R")
     return torch.atan2(R[..., 1, 0], R[..., 0, 0])
 
 
@@ -36,6 +37,7 @@ def wrap_angle(angle: Tensor) -> Tensor:
 def normalize_quaternion(q: Tensor) -> Tensor:
     """Unit quaternions ``(..., 4)`` wxyz with non-negative w."""
     check_shape(q, ("*", 4), "q")
+    check_floating(q, "q")
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(q.dtype).tiny)
     return torch.where(q[..., :1] < 0, -q, q)
 
@@ -50,4 +52,5 @@ def quaternion_to_matrix(q: Tensor) -> Tensor:
 def matrix_to_quaternion(R: Tensor) -> Tensor:
     """Unit quaternions ``(..., 4)`` wxyz from rotation matrices ``(..., 3, 3)``."""
     check_shape(R, ("*", 3, 3), "R")
+    check_floating(R, "R")
     return normalize_quaternion(_k_R_to_quat(R))

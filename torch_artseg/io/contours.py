@@ -199,6 +199,8 @@ def extract_contour(
         ``(N, 2)`` float64 points ``(x, y)``, uniformly spaced, counter-clockwise on
         screen (negative :func:`signed_area`), starting near the top-left of the outline
         (the topmost boundary pixel, leftmost among ties). 8-connected components.
+        Where the object touches the image border the contour follows the outermost
+        pixel centres.
 
     Raises:
         ValueError: the mask is not 2-D, has no foreground pixel, or ``score`` has

@@ -45,8 +45,15 @@ def _fixed(points: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(points, np.float64) * _SCALE).astype(np.int32).reshape(-1, 1, 2)
 
 
+def _numpy(x) -> np.ndarray:
+    """float64 numpy array from an array-like or a (CPU/GPU, grad) torch tensor."""
+    if hasattr(x, "detach") and hasattr(x, "cpu"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
 def _check_outline(outline: np.ndarray, what: str) -> np.ndarray:
-    o = np.asarray(outline, dtype=np.float64)
+    o = _numpy(outline)
     if o.ndim != 2 or o.shape[1] != 2:
         raise ValueError(f"{what}: expected an outline of shape (M, 2), got {o.shape}")
     if not np.all(np.isfinite(o)):
@@ -67,8 +74,9 @@ def draw_overlay(
 
     Args:
         frame: ``uint8 (H, W, 3)`` RGB; not modified.
-        parts: ``(part_id, outline)`` pairs; ``outline`` ``(M, 2)`` float ``(x, y)`` is
-            drawn as a closed anti-aliased polyline in the part's colour.
+        parts: ``(part_id, outline)`` pairs; ``outline`` ``(M, 2)`` float ``(x, y)``
+            (numpy or torch) is drawn as a closed anti-aliased polyline in the part's
+            colour.
         joints: ``(x, y)`` joint positions, drawn as white-ringed dots.
         data_points: optional ``(K, 2)`` data points ``(x, y)`` drawn as small light dots.
         thickness: line thickness in pixels; default ``max(1, round(min(H, W) / 240))``.
@@ -84,7 +92,7 @@ def draw_overlay(
     h, w = out.shape[:2]
     th = int(thickness) if thickness is not None else max(1, int(round(min(h, w) / 240)))
     if data_points is not None:
-        dp = np.asarray(data_points, dtype=np.float64).reshape(-1, 2)
+        dp = _numpy(data_points).reshape(-1, 2)
         dp = dp[np.all(np.isfinite(dp), axis=1)]
         for p in _fixed(dp).reshape(-1, 2):
             cv2.circle(out, (int(p[0]), int(p[1])), int(_SCALE), (235, 235, 235), -1, cv2.LINE_AA, _SHIFT)
@@ -102,6 +110,7 @@ def draw_overlay(
             )
     r = max(2.0, 0.012 * min(h, w))
     for j in joints:
+        j = _numpy(j).reshape(-1)
         x, y = float(j[0]), float(j[1])
         if not (np.isfinite(x) and np.isfinite(y)):
             continue
@@ -114,11 +123,13 @@ def draw_overlay(
 def labels_from_parts(mask: np.ndarray, parts: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
     """Label every silhouette pixel with the part whose outline contains it.
 
-    Each outline polygon is rasterised (``cv2.fillPoly``, sub-pixel vertices). A mask
-    pixel inside exactly one polygon gets that part's id; a pixel inside none or several
-    goes to the part of smallest signed distance (distance to the polygon outside it,
-    minus the depth inside it; Euclidean distance transforms), i.e. to the nearest part
-    or, where parts overlap, to the one it lies deepest in. Pixels outside the mask are 0.
+    Each outline polygon is rasterised (``cv2.fillPoly`` with sub-pixel vertices: a pixel
+    is inside when its centre is, up to OpenCV's rounding of each scan-line span to the
+    nearest pixel, i.e. within half a pixel at the edges). A mask pixel inside exactly
+    one polygon gets that part's id; a pixel inside none or several goes to the part of
+    smallest signed distance (distance to the polygon outside it, minus the depth inside
+    it; Euclidean distance transforms), i.e. to the nearest part or, where parts
+    overlap, to the one it lies deepest in. Pixels outside the mask are 0.
 
     Args:
         mask: ``(H, W)`` bool (nonzero = object).

@@ -2,7 +2,8 @@
 
 Frames come back as ``uint8`` arrays of shape ``(H, W, 3)`` in **RGB** order (OpenCV's
 BGR is converted), whatever the file holds: grayscale frames are replicated to three
-channels, an alpha channel is dropped and 16-bit frames are scaled to 8 bits.
+channels, an alpha channel is dropped, 16-bit frames are scaled to 8 bits and
+floating-point TIFFs are read as values in ``[0, 1]``.
 
 Everything a user can get wrong about the input raises :class:`InputError` (a
 ``ValueError``) whose message names the file and what was expected and found, so that a

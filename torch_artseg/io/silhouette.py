@@ -123,8 +123,11 @@ class Segmenter:
 
     The background model (polynomial coefficients and noise scale) is kept between
     calls: from the second frame on it is reused and refitted on the pixels classified
-    as background, which is faster and more stable than starting afresh. Call
-    :meth:`reset` when the scene changes. Frames of another size reset it.
+    as background, which is faster and more stable than starting afresh. A frame that
+    the kept model does not explain (scene cut, lighting change) is refitted from its own
+    border before an error is raised; :meth:`reset` forces that. Frames of another size
+    reset the model. About 5 ms per 320x240 frame once the model is set (first frame
+    about 25 ms).
 
     Args (all keyword-only):
         degree: total degree of the background polynomial per channel (default 2:
@@ -334,23 +337,23 @@ class Segmenter:
         self._prepare(h, w)
         img = np.ascontiguousarray(frame).astype(np.float32) * np.float32(1.0 / 255.0)
 
-        if self._coef is None:
-            # New scene: fit the border band, then refine twice on classified background.
-            self._noise_floor = np.maximum(self._diff_noise(img), 1.0 / 255.0).astype(np.float32)
-            step, a = self._grids["fine"]
-            fine_img = np.ascontiguousarray(img[::step, ::step])
-            fine = fine_img.reshape(-1, 3)
-            border = self._fine_border
-            coef, scale = self._robust_fit(a[border], fine[border])
-            self._coef, self._noise = coef, np.maximum(scale, self._noise_floor)
-            for _ in range(2):
-                bg = self._eval(self._coef, step)
-                z, sh = self._distance(fine_img, bg, self._noise)
-                t = self._threshold(z[~sh])
-                if not np.isfinite(t):
-                    break
-                self._refit("fine", fine_img, bg, z, (z > t) & ~sh, t)
-        result = self._full(img, what)
+        fresh = self._coef is None
+        if fresh:
+            self._init_model(img)
+        try:
+            result = self._full(img, what)
+        except InputError:
+            if fresh:
+                self.reset()  # do not keep a model fitted to a frame that failed
+                raise
+            # The kept model may not fit this frame (scene cut): start again from it.
+            fresh = True
+            self._init_model(img)
+            try:
+                result = self._full(img, what)
+            except InputError:
+                self.reset()
+                raise
         # Refit the model on this frame's background, for the next frame (and for this
         # one again if the background changed noticeably, e.g. a lighting change).
         step = self._grids["fit"][0]
@@ -362,9 +365,31 @@ class Segmenter:
             np.ascontiguousarray(result.dilated[::step, ::step]),
             result.t_mid,
         )
-        if change > 1.0:
+        if change > 10.0 and not fresh:
+            # The scene changed (cut, strong lighting change): start again from the border.
+            self._init_model(img)
+            result = self._full(img, what)
+        elif change > 1.0:
             result = self._full(img, what)
         return result.seg
+
+    def _init_model(self, img: np.ndarray) -> None:
+        """Fit the background of a new scene: border band, then two refits on the
+        pixels classified as background."""
+        self._noise_floor = np.maximum(self._diff_noise(img), 1.0 / 255.0).astype(np.float32)
+        step, a = self._grids["fine"]
+        fine_img = np.ascontiguousarray(img[::step, ::step])
+        fine = fine_img.reshape(-1, 3)
+        border = self._fine_border
+        coef, scale = self._robust_fit(a[border], fine[border])
+        self._coef, self._noise = coef, np.maximum(scale, self._noise_floor)
+        for _ in range(2):
+            bg = self._eval(self._coef, step)
+            z, sh = self._distance(fine_img, bg, self._noise)
+            t = self._threshold(z[~sh])
+            if not np.isfinite(t):
+                break
+            self._refit("fine", fine_img, bg, z, (z > t) & ~sh, t)
 
     def _refit(self, grid: str, img_g, bg_g, z_g, fg_g, t: float) -> float:
         """Refit the background on grid pixels away from ``fg_g``; returns the largest

@@ -23,9 +23,10 @@ import math
 from typing import NamedTuple
 
 import torch
+import torch.autograd.forward_ad as fwAD
 from torch import Tensor, nn
 
-from .._checks import check_finite, check_floating, check_positive, check_shape
+from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
 from ..geometry.deformations import bending_zone, check_bending_params, piecewise_bend, taper
 from ..geometry.primitives import superellipse, superquadric
 from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
@@ -136,23 +137,42 @@ class SampledModel(NamedTuple):
 
 
 def validate_params(p: PartParams) -> None:
-    """Raise clear errors for inconsistent shapes, non-finite or out-of-range values."""
+    """Raise clear errors for inconsistent shapes, non-finite or out-of-range values.
+
+    Raises:
+        TypeError: ``p`` is not a :class:`PartParams`, an entry is not a
+            tensor, not floating point, or differs in dtype/device from
+            ``translation``.
+        ValueError: wrong shapes (see the module docstring), non-finite
+            values, sizes ``a0..a3`` or ``eps`` not > 0, ``b1 > b2``, a zero
+            quaternion, or a missing ``a3`` in 3D.
+    """
+    if not isinstance(p, PartParams):
+        raise TypeError(f"params: expected a PartParams, got {type(p).__name__}")
     t = p.pose.translation
     check_floating(t, "translation")
     check_shape(t, ("B", (2, 3)), "translation")
     B, d = t.shape
+    if d == 3 and p.shape.a3 is None:
+        raise ValueError("a3: expected a (B,) tensor for a 3D model, got None")
+    named = {"rotation": p.pose.rotation, "a0": p.shape.a0, "a1": p.shape.a1, "a2": p.shape.a2,
+             "eps": p.shape.eps}
+    if d == 3:
+        named["a3"] = p.shape.a3
+    named.update(zip(GlobalDeformation._fields, p.deformation))
+    if p.local is not None:
+        named["local"] = p.local
+    for name, v in named.items():
+        check_floating(v, name)
+    check_same_device_dtype(t, named, "translation")
     if d == 2:
         check_shape(p.pose.rotation, (B,), "rotation (2D angle)")
         check_shape(p.shape.eps, (B,), "eps")
     else:
         check_shape(p.pose.rotation, (B, 4), "rotation (3D quaternion wxyz)")
         check_shape(p.shape.eps, (B, 2), "eps")
-        if p.shape.a3 is None:
-            raise ValueError("a3: expected a (B,) tensor for a 3D model, got None")
-    names = {"a0": p.shape.a0, "a1": p.shape.a1, "a2": p.shape.a2}
-    if d == 3:
-        names["a3"] = p.shape.a3
-    for name, v in names.items():
+    for name in ("a0", "a1", "a2", "a3") if d == 3 else ("a0", "a1", "a2"):
+        v = named[name]
         check_shape(v, (B,), name)
         check_finite(v, name)
         check_positive(v, name)
@@ -163,10 +183,14 @@ def validate_params(p: PartParams) -> None:
     check_bending_params(p.deformation.b0, p.deformation.b1, p.deformation.b2)
     for name, v in (("translation", t), ("rotation", p.pose.rotation), ("taper", p.deformation.taper)):
         check_finite(v, name)
+    if d == 3 and bool((p.pose.rotation.norm(dim=-1) == 0).any()):
+        raise ValueError("rotation: expected non-zero quaternions (wxyz), got a zero quaternion")
     if p.local is not None:
+        if d == 2:
+            check_shape(p.local, (B, "n_nodes", 2, 2), "local (2D FEM dofs)")
+        else:
+            check_shape(p.local, (B, "nu", "nv", 4, 3), "local (3D FEM dofs)")
         check_finite(p.local, "local")
-        if p.local.shape[0] != B or p.local.shape[-1] != d:
-            raise ValueError(f"local: expected shape (B={B}, ..., {d}), got {tuple(p.local.shape)}")
 
 
 def part_primitive(p: PartParams, u: Tensor) -> Tensor:
@@ -206,6 +230,8 @@ def part_points(p: PartParams, u: Tensor, *, fem: ContourFEM | GridFEM | None = 
     Returns:
         ``(B, N, d)`` points.
     """
+    if frame not in ("world", "model"):
+        raise ValueError(f"frame: expected 'world' or 'model', got {frame!r}")
     e = part_primitive(p, u)
     g = p.deformation
     s = taper(e, g.taper, p.half_length())
@@ -232,6 +258,21 @@ def _grid_uv(n: int | tuple[int, int], dtype, device) -> Tensor:
 def contour_u(n: int, *, dtype=torch.float64, device=None) -> Tensor:
     """``(n,)`` equally spaced contour parameters in ``[-pi, pi)``."""
     return torch.arange(n, dtype=dtype, device=device) * (2 * math.pi / n) - math.pi
+
+
+def _central_difference(fn, u: Tensor, direction: Tensor, dim: int) -> Tensor:
+    """Direction of ``d fn(u) / d u`` along ``direction`` by central differences.
+
+    Step ``eps^(1/3)`` rad (balances truncation and rounding); in 3D the latitude
+    step stays below half the distance to the pole. Only the direction is meant.
+    """
+    h = float(torch.finfo(u.dtype).eps) ** (1.0 / 3.0)
+    if dim == 3:
+        hu = (0.5 * (math.pi / 2 - u[..., :1].abs())).clamp(min=1e-3 * h, max=h)
+        step = direction * torch.cat([hu, torch.full_like(hu, h)], -1)
+    else:
+        step = direction * h
+    return fn(u + step) - fn(u - step)
 
 
 class PartModel(nn.Module):
@@ -307,7 +348,8 @@ class PartModel(nn.Module):
         validate_params(p)
         own = self.params
         pairs = [(own.pose.translation, p.pose.translation), (own.pose.rotation, p.pose.rotation)]
-        pairs += list(zip([t for t in own.shape if t is not None], [t for t in p.shape if t is not None]))
+        # pair the shape fields by name: a 2D model has no a3 (an a3 given in p is ignored)
+        pairs += [(dst, src) for dst, src in zip(own.shape, p.shape) if dst is not None]
         pairs += list(zip(own.deformation, p.deformation))
         if own.local is not None and p.local is not None:
             pairs.append((own.local, p.local))
@@ -343,8 +385,16 @@ class PartModel(nn.Module):
                 (``nv = 2 nu``) or ``(nu, nv)``.
 
         Returns:
-            :class:`SampledModel` with points ``(B, N, d)``, outward normals,
+            :class:`SampledModel` with points ``(B, N, d)``, outward unit
+            normals (from the exact tangents ``dx/du`` (2D) or ``dx/dv x dx/du``
+            (3D), forward-mode autograd; differentiable in the parameters),
             ``u``, zones and the undeformed major-axis coordinate.
+
+        Note:
+            For ``eps != 1`` the primitive's speed is 0 or infinite at the axis
+            parameters (multiples of pi/2, which ``contour_u(n)`` hits when
+            ``4 | n``); with local deformations the normal there is
+            ill-conditioned (dominated by ``d_u`` for ``eps > 1``).
         """
         p = self.params
         dtype, device = self.translation.dtype, self.translation.device
@@ -359,16 +409,32 @@ class PartModel(nn.Module):
         return SampledModel(pts, normals, u, zone, model_y)
 
     def _normals(self, u: Tensor, n) -> Tensor:
+        # Tangents dx/du (and dx/dv in 3D) of the model-frame points by
+        # forward-mode autograd (torch.func.jvp: exact derivatives of the evaluated
+        # model, composable with torch.func transforms and with reverse-mode
+        # autograd in the parameters), rotated into the world frame. Inside a
+        # torch.autograd.forward_ad level, which cannot nest, central differences
+        # are used instead.
+        p = self.params
+        R = p.rotation_matrix()
+
+        def model_points(uu: Tensor) -> Tensor:
+            return part_points(p, uu, fem=self.fem, frame="model")
+
+        def tangent(direction: Tensor) -> Tensor:
+            if getattr(fwAD, "_current_level", -1) >= 0:  # inside a forward-AD level: no nested jvp
+                t = _central_difference(model_points, u, direction, self.dim)
+            else:
+                t = torch.func.jvp(model_points, (u,), (direction,))[1]
+            return (t.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)
+
         if self.dim == 2:
-            h = 1e-4 * 2 * math.pi / u.shape[0]
-            t = self(u + h) - self(u - h)
+            t = tangent(torch.ones_like(u))
             nrm = torch.stack([t[..., 1], -t[..., 0]], -1)
         else:
-            h = 1e-4
-            du = torch.tensor([h, 0.0], dtype=u.dtype, device=u.device)
-            dv = torch.tensor([0.0, h], dtype=u.dtype, device=u.device)
-            tu = self(u + du) - self(u - du)
-            tv = self(u + dv) - self(u - dv)
+            one, zero = torch.ones_like(u[..., 0]), torch.zeros_like(u[..., 0])
+            tu = tangent(torch.stack([one, zero], -1))
+            tv = tangent(torch.stack([zero, one], -1))
             nrm = torch.linalg.cross(tv, tu)
         return nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(nrm.dtype).tiny)
 

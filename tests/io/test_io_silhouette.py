@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+
+from torch_artseg.io import InputError, Segmenter, extract_contour, foreground_score, segment_foreground
+
+
+def iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+def _articulated(shapes, dx=0.0, bend=0.0):
+    """Two rectangles joined at an elbow plus a round end: an articulated-looking object."""
+    return shapes["union"](
+        shapes["box"](60.3 + dx, 62.2, 28.0, 7.5, -0.15),
+        shapes["box"](98.0 + dx, 70.1 + 10 * bend, 24.0, 6.5, 0.6 + bend),
+        shapes["disk"](40.2 + dx, 58.0, 11.3),
+    )
+
+
+CASES = {
+    "bright_on_dark_gradient": dict(obj=(0.9, 0.85, 0.8), bg0=(0.12, 0.15, 0.18), bg1=(0.3, 0.3, 0.35)),
+    "dark_on_bright": dict(obj=(0.08, 0.08, 0.1), bg0=(0.85, 0.85, 0.82), bg1=(0.65, 0.68, 0.72)),
+    "coloured_same_brightness": dict(obj=(0.75, 0.25, 0.2), bg0=(0.45, 0.45, 0.45), bg1=(0.35, 0.4, 0.45)),
+    "blue_on_green": dict(obj=(0.2, 0.3, 0.8), bg0=(0.2, 0.6, 0.3), bg1=(0.25, 0.5, 0.3)),
+    # background brightness spans more than the object's contrast: needs the shading model
+    "strong_gradient_vignette": dict(
+        obj=(0.85, 0.75, 0.3), bg0=(0.1, 0.1, 0.12), bg1=(0.75, 0.75, 0.75), vignette=0.4
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_segment_foreground_iou(case, scene, shapes):
+    img, truth, _ = scene(_articulated(shapes), noise=4 / 255, shadow=0.3, seed=1, **CASES[case])
+    mask = segment_foreground(img)
+    assert mask.dtype == bool and mask.shape == truth.shape
+    assert iou(mask, truth) >= 0.97
+    # the soft shadow (down-right of the object) stays background
+    assert (mask & ~truth).sum() < 0.02 * truth.sum()
+
+
+def test_no_shadow_no_noise_and_grayscale(scene, shapes):
+    img, truth, _ = scene(_articulated(shapes), noise=0.0, shadow=0.0)
+    assert iou(segment_foreground(img), truth) >= 0.98
+    gray = img.mean(axis=2).round().astype(np.uint8)
+    assert iou(segment_foreground(gray), truth) >= 0.97
+
+
+def test_object_touching_border(scene, shapes):
+    inside = shapes["union"](shapes["box"](20.0, 60.3, 35.0, 8.2, 0.1), shapes["disk"](60.0, 62.0, 14.0))
+    img, truth, _ = scene(inside, seed=4)
+    assert iou(segment_foreground(img), truth) >= 0.97
+
+
+def test_segmenter_sequence_reuses_model(scene, shapes):
+    seg = Segmenter()
+    for k in range(5):
+        img, truth, _ = scene(_articulated(shapes, dx=3.0 * k, bend=0.1 * k), seed=10 + k)
+        r = seg.segment(img, name=f"{k:04d}.png")
+        assert iou(r.mask, truth) >= 0.97
+        assert r.background.shape == img.shape and r.background.dtype == np.float32
+        assert r.noise.shape == (3,)
+        # the noise estimate is close to the rendered sigma (4 grey levels)
+        assert np.all(np.abs(r.noise * 255 - 4.0) < 1.0)
+    # the state carries over: a fresh segmenter gives (nearly) the same mask
+    fresh = segment_foreground(img)
+    assert iou(fresh, r.mask) >= 0.99
+    # a scene cut (other background and object colours) is detected and refitted
+    img, truth, _ = scene(_articulated(shapes), seed=20, **CASES["dark_on_bright"])
+    assert iou(seg(img), truth) >= 0.97
+    # a frame without object raises, and the next good frame is still segmented
+    empty, _, _ = scene(lambda X, Y: np.zeros(X.shape, bool), seed=21, **CASES["dark_on_bright"])
+    with pytest.raises(InputError):
+        seg(empty)
+    img, truth, _ = scene(_articulated(shapes, dx=5.0), seed=22, **CASES["dark_on_bright"])
+    assert iou(seg(img), truth) >= 0.97
+
+
+def test_score_subpixel_edge(scene, shapes):
+    cx, cy, rad = 78.3, 61.6, 30.4
+    img, truth, _ = scene(shapes["disk"](cx, cy, rad), shadow=0.0, seed=2)
+    s = foreground_score(img)
+    assert s.dtype == np.float32 and s.shape == truth.shape
+    assert s.min() >= 0.0 and s.max() <= 1.0
+    assert np.mean(s[truth] > 0.5) > 0.97
+    p = extract_contour(segment_foreground(img), score=s)
+    err = np.hypot(p[:, 0] - cx, p[:, 1] - cy) - rad
+    assert np.abs(err).max() < 0.4
+    assert np.sqrt(np.mean(err**2)) < 0.15
+
+
+def test_errors(scene, shapes):
+    flat = np.full((60, 80, 3), 120, np.uint8)
+    with pytest.raises(InputError, match="no object"):
+        segment_foreground(flat)
+    empty, _, _ = scene(lambda X, Y: np.zeros(X.shape, bool), seed=3)
+    with pytest.raises(InputError, match=r"no object found in frame 0007\.png"):
+        segment_foreground(empty, name="0007.png")
+    big, _, _ = scene(shapes["box"](80.0, 60.0, 70.0, 52.0), seed=3)
+    with pytest.raises(InputError, match="cover"):
+        segment_foreground(big, max_area=0.5)
+    with pytest.raises(TypeError, match="uint8"):
+        segment_foreground(flat.astype(np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        segment_foreground(np.zeros((60, 80, 4), np.uint8))
+    with pytest.raises(ValueError, match="shadow_ratio"):
+        Segmenter(shadow_ratio=1.5)

@@ -1,0 +1,380 @@
+"""Tests of torch_artseg.pipeline: the results contract of DESIGN.md section 6.
+
+The tracker is still being tuned, so nothing here asserts how many parts or joints are
+found; only the contract (names, headers, types, consistency between the files) and the
+behaviour on bad frames. Fast tracker options keep the runs short.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from torch_artseg.data import robot_arm_2link
+from torch_artseg.io import InputError, ResultsWriter, open_frames, validate_summary
+from torch_artseg.pipeline import (
+    PART_COLUMNS,
+    auto_spacing,
+    compare_to_ground_truth,
+    plot_run,
+    run_sequence,
+    write_synthetic_frames,
+)
+from torch_artseg.segmentation.tracker import TrackerOptions
+
+FAST = TrackerOptions(iterations=2, n_samples=32, rounds=1)
+T = 8
+PART_HEADER = ["frame", "part", "x", "y", "angle", "a0", "a1", "a2", "eps", "taper",
+               "b0", "b1", "b2", "bend_angle", "rms"]
+JOINT_HEADER = ["frame", "joint", "part_a", "part_b", "x", "y"]
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def read_label(path):
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert img is not None, path
+    return img
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return robot_arm_2link(frames=T, seed=1)
+
+
+@pytest.fixture(scope="module")
+def run(seq, tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    folder = root / "frames"
+    write_synthetic_frames(seq, folder)
+    calls = []
+    result = run_sequence(open_frames(folder), root / "out", options=FAST, spacing=5.0,
+                          progress=lambda i, n: calls.append((i, n)))
+    return result, calls, folder
+
+
+def test_contract_files_and_headers(run):
+    result, _, folder = run
+    out = result.out_dir
+    for name in ("summary.json", "parts.csv", "joints.csv", "labels", "overlay"):
+        assert (out / name).exists(), name
+    assert read_rows(out / "parts.csv")[0] == PART_HEADER == list(PART_COLUMNS)
+    assert read_rows(out / "joints.csv")[0] == JOINT_HEADER
+    assert sorted(p.name for p in (out / "labels").iterdir()) == [f"{i:04d}.png" for i in range(T)]
+    assert sorted(p.name for p in (out / "overlay").iterdir()) == [f"{i:04d}.png" for i in range(T)]
+    # no temporary files left behind
+    assert not [p for p in out.rglob(".artseg-tmp-*")]
+
+
+def test_summary_validates_and_matches_return(run, seq):
+    result, _, folder = run
+    s = json.loads((result.out_dir / "summary.json").read_text())
+    validate_summary(s, image_size=(seq.frames.shape[2], seq.frames.shape[1]))
+    assert s == result.summary
+    assert s["version"] == 1 and s["frames"] == T and s["complete"] is True
+    assert s["input_frames"] == T and s["input"] == str(folder)
+    assert s["image_size"] == [320, 240]
+    assert result.seconds == pytest.approx(s["timing"]["seconds"])
+    assert result.frames_per_second == pytest.approx(T / result.seconds, rel=1e-9)
+    # splits name parts that existed; joint parts are ids that appear in parts.csv
+    rows = read_rows(result.out_dir / "parts.csv")[1:]
+    seen_ids = {int(r[1]) for r in rows}
+    for sp in s["splits"]:
+        assert sp["part"] not in {p["id"] for p in s["parts"]}  # a split part is gone
+        assert set(sp["into"]) <= seen_ids
+    for j in s["joints"]:
+        assert set(j["parts"]) <= {p["id"] for p in s["parts"]}
+        assert 0 <= j["established_frame"] < T
+
+
+def test_csv_rows_consistent_with_summary(run):
+    result, _, _ = run
+    s = result.summary
+    rows = read_rows(result.out_dir / "parts.csv")[1:]
+    frames = [int(r[0]) for r in rows]
+    assert frames == sorted(frames) and set(frames) == set(range(T))
+    for r in rows:
+        assert len(r) == len(PART_HEADER)
+        vals = [float(v) for v in r[2:]]
+        assert np.all(np.isfinite(vals))
+        a0, a1, a2 = vals[3], vals[4], vals[5]
+        assert a0 > 0 and a1 > 0 and a2 > 0
+        b0, b1, b2, bend = vals[8], vals[9], vals[10], vals[11]
+        assert b1 <= b2 + 1e-9
+        assert bend == pytest.approx(b0 * (b2 - b1), rel=1e-6, abs=1e-9)
+        assert float(r[-1]) >= 0  # rms
+    # parts alive at the end are those of the last frame's rows, once each
+    last = [int(r[1]) for r in rows if int(r[0]) == T - 1]
+    assert sorted(last) == sorted(p["id"] for p in s["parts"])
+    assert len(set(last)) == len(last)
+    jrows = read_rows(result.out_dir / "joints.csv")[1:]
+    est = {j["id"]: j for j in s["joints"]}
+    for r in jrows:
+        f, jid = int(r[0]), int(r[1])
+        assert jid in est and f >= est[jid]["established_frame"]
+        assert np.isfinite([float(r[4]), float(r[5])]).all()
+    for jid, j in est.items():
+        at_last = [r for r in jrows if int(r[0]) == T - 1 and int(r[1]) == jid]
+        assert len(at_last) == 1
+        assert [int(at_last[0][2]), int(at_last[0][3])] == j["parts"]
+        assert j["position"] == pytest.approx([float(at_last[0][4]), float(at_last[0][5])], rel=1e-8)
+
+
+def test_labels_and_overlays(run, seq):
+    result, _, _ = run
+    out = result.out_dir
+    rows = read_rows(out / "parts.csv")[1:]
+    for f in range(T):
+        lab = read_label(out / "labels" / f"{f:04d}.png")
+        assert lab.dtype == np.uint8 and lab.shape == (240, 320)
+        ids = {int(r[1]) for r in rows if int(r[0]) == f}
+        assert set(np.unique(lab).tolist()) <= {0} | ids
+        # every silhouette pixel is labelled: compare with the true object
+        fg, truth = lab > 0, seq.labels[f] > 0
+        iou = (fg & truth).sum() / (fg | truth).sum()
+        assert iou > 0.9, (f, iou)
+        ov = cv2.cvtColor(read_label(out / "overlay" / f"{f:04d}.png"), cv2.COLOR_BGR2RGB)
+        assert ov.dtype == np.uint8 and ov.shape == (240, 320, 3)
+        assert np.any(ov != seq.frames[f])  # the models were drawn
+
+
+def test_progress_callback(run):
+    _, calls, _ = run
+    assert calls == [(i, T) for i in range(T)]
+
+
+def test_write_synthetic_frames_roundtrip(seq, tmp_path):
+    paths = write_synthetic_frames(seq, tmp_path / "f")
+    assert [p.name for p in paths] == [f"{i:04d}.png" for i in range(T)]
+    src = open_frames(tmp_path / "f")
+    assert len(src) == T and src.image_size == (320, 240)
+    for i, frame in src:
+        np.testing.assert_array_equal(frame, seq.frames[i])
+    with pytest.raises(ValueError, match="uint8"):
+        write_synthetic_frames(np.zeros((2, 8, 8, 3), np.float32), tmp_path / "g")
+
+
+def test_given_masks_label_exactly_the_mask(seq, tmp_path):
+    masks = [seq.labels[i] > 0 for i in range(3)]
+    result = run_sequence(seq.frames[:3], tmp_path / "out", masks=masks, options=FAST, spacing=5.0)
+    assert result.summary["frames"] == 3 and "input" not in result.summary
+    for i in range(3):
+        lab = read_label(tmp_path / "out" / "labels" / f"{i:04d}.png")
+        np.testing.assert_array_equal(lab > 0, masks[i])
+
+
+def test_failing_frame_keeps_earlier_outputs(seq, tmp_path):
+    frames = seq.frames[:5].copy()
+    frames[3] = 90  # a blank frame: no object
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match=r"frame 3\b"):
+        run_sequence(frames, out, options=FAST, spacing=5.0)
+    assert sorted(p.name for p in (out / "labels").iterdir()) == ["0000.png", "0001.png", "0002.png"]
+    assert sorted(p.name for p in (out / "overlay").iterdir()) == ["0000.png", "0001.png", "0002.png"]
+    s = json.loads((out / "summary.json").read_text())
+    validate_summary(s, image_size=(320, 240))
+    assert s["frames"] == 3 and s["complete"] is False and "frame 3" in s["error"]
+    assert {int(r[0]) for r in read_rows(out / "parts.csv")[1:]} == {0, 1, 2}
+
+
+def test_failing_first_frame_writes_empty_summary(tmp_path):
+    frames = np.full((2, 40, 50, 3), 128, np.uint8)
+    with pytest.raises(InputError, match="frame 0"):
+        run_sequence(frames, tmp_path / "out", options=FAST)
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    validate_summary(s, image_size=(50, 40))
+    assert s["frames"] == 0 and s["parts"] == [] and s["complete"] is False
+
+
+def test_bad_arguments(seq, tmp_path):
+    with pytest.raises(ValueError, match="spacing"):
+        run_sequence(seq.frames[:2], tmp_path / "a", spacing=-1.0)
+    with pytest.raises(ValueError, match="uint8"):
+        run_sequence(seq.frames[:2].astype(np.float32), tmp_path / "b")
+    with pytest.raises(TypeError, match="frames"):
+        run_sequence(object(), tmp_path / "c")
+    with pytest.raises(InputError, match="one mask per frame"):
+        run_sequence(seq.frames[:2], tmp_path / "d", masks=[seq.labels[0] > 0])
+    with pytest.raises(InputError, match="no frames"):
+        run_sequence(seq.frames[:0], tmp_path / "e")
+
+
+def test_auto_spacing():
+    assert auto_spacing(150.0) == 1.0
+    assert auto_spacing(600.0) == pytest.approx(2.0)
+    assert auto_spacing(5000.0) == 3.0
+    with pytest.raises(ValueError):
+        auto_spacing(0.0)
+
+
+def test_plot_run(run, tmp_path):
+    pytest.importorskip("matplotlib")
+    result, _, _ = run
+    path = plot_run(result.out_dir)
+    assert path == result.out_dir / "parameters.png"
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 300
+    assert img.std() > 5  # not a blank image
+    with pytest.raises(FileNotFoundError, match="parts.csv"):
+        plot_run(tmp_path)
+
+
+def test_plot_run_without_matplotlib(run, monkeypatch):
+    for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # makes "import matplotlib" fail
+    with pytest.raises(ImportError, match="'plot' extra"):
+        plot_run(run[0].out_dir)
+
+
+def test_compare_to_ground_truth(seq, tmp_path):
+    """A hand-written results folder with one joint 5 px off the truth and one spurious."""
+    w = ResultsWriter(tmp_path, image_size=(320, 240))
+    true = seq.joints[:, 0]  # (T, 2): the elbow
+    rows = []
+    for f in range(2, T):
+        rows.append({"frame": f, "joint": 1, "part_a": 2, "part_b": 3, "x": true[f, 0] + 3.0, "y": true[f, 1] - 4.0})
+        rows.append({"frame": f, "joint": 4, "part_a": 3, "part_b": 5, "x": 0.0, "y": 0.0})
+    w.add_joint_rows(rows)
+    w.write_summary({
+        "version": 1, "frames": T, "image_size": [320, 240],
+        "parts": [{"id": i, "parent": 1, "created_frame": 1} for i in (2, 3, 5)],
+        "splits": [], "joints": [{"id": 1, "parts": [2, 3], "established_frame": 2},
+                                 {"id": 4, "parts": [3, 5], "established_frame": 2}],
+        "timing": {"seconds": 1.0, "frames_per_second": 8.0},
+    })
+    cmp = compare_to_ground_truth(seq, tmp_path)
+    assert (cmp.true_parts, cmp.found_parts, cmp.true_joints) == (2, 3, 1)
+    by_id = {m.joint: m for m in cmp.joints}
+    assert by_id[1].true_joint == 0 and by_id[1].frames == T - 2
+    assert by_id[1].mean_error == pytest.approx(5.0) and by_id[1].last_error == pytest.approx(5.0)
+    assert by_id[4].true_joint is None and np.isnan(by_id[4].mean_error)
+
+
+class _ScriptedTracker:
+    """Stands in for ArticulatedTracker with a known story, independent of its tuning:
+    one part, split at frame 2 into parts 2 and 3 placed on the true links, joint 1
+    established at frame 3 at the true elbow."""
+
+    seq = None
+
+    def __init__(self, *, options, dtype, device):
+        import torch
+
+        from torch_artseg.segmentation.tracker import Joint, Part, SplitEvent
+
+        self.torch, self.Part, self.Joint, self.SplitEvent = torch, Part, Joint, SplitEvent
+        self.parts, self.joints, self.splits, self.frame = [], [], [], -1
+
+    def _params(self, segments):
+        from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+
+        torch = self.torch
+        c, ang, half, rad = [], [], [], []
+        for a, b, r in segments:
+            d = b - a
+            c.append((a + b) / 2)
+            ang.append(np.arctan2(-d[0], d[1]))  # the model's major axis y along the link
+            half.append(np.linalg.norm(d) / 2 + r)
+            rad.append(r)
+        t = lambda v: torch.tensor(np.asarray(v, np.float64))  # noqa: E731
+        half = t(half)
+        return PartParams(Pose(t(c), t(ang)), Shape(torch.ones_like(half), t(rad), half, None, torch.full_like(half, 0.3)),
+                          GlobalDeformation(torch.zeros_like(half), torch.zeros_like(half), -half / 3, half / 3), None)
+
+    def step(self, points):
+        from torch_artseg.segmentation.tracker import FrameState
+
+        torch = self.torch
+        self.frame += 1
+        t = self.frame
+        ax, r = self.seq.link_axes[t], self.seq.radii.mean(axis=1)
+        split = None
+        if t == 0:
+            self.parts = [self.Part(1, None, 0, None)]
+        if t == 2:
+            self.parts = [self.Part(2, 1, 2, None), self.Part(3, 1, 2, None)]
+            split = self.SplitEvent(2, 1, (2, 3))
+            self.splits.append(split)
+            self.joints.append(self.Joint(1, 2, 3, 2, torch.zeros(2), torch.zeros(2)))
+        if t == 3:
+            self.joints[0].established_frame = 3
+        if len(self.parts) == 1:
+            params = self._params([(ax[0], ax[-1], r.max())])
+        else:
+            params = self._params([(ax[0], ax[1], r[0]), (ax[1], ax[2], r[1])])
+        for p in self.parts:
+            p.rms_history.append(0.5)
+        est = [(j, torch.tensor(self.seq.joints[t, 0])) for j in self.joints if j.established]
+        B = len(self.parts)
+        return FrameState(t, list(self.parts), params, est, torch.ones(B, len(points)) / B,
+                          torch.full((B,), 0.5, dtype=torch.float64), split)
+
+
+def test_splits_and_joints_reach_every_output(seq, tmp_path, monkeypatch):
+    import torch_artseg.pipeline as pipeline
+
+    monkeypatch.setattr(_ScriptedTracker, "seq", seq)
+    monkeypatch.setattr(pipeline, "ArticulatedTracker", _ScriptedTracker)
+    out = tmp_path / "out"
+    result = run_sequence(seq.frames[:5], out, spacing=5.0)
+    s = json.loads((out / "summary.json").read_text())
+    validate_summary(s, image_size=(320, 240))
+    assert s["splits"] == [{"frame": 2, "part": 1, "into": [2, 3]}]
+    assert s["parts"] == [{"id": 2, "parent": 1, "created_frame": 2}, {"id": 3, "parent": 1, "created_frame": 2}]
+    assert [(j["id"], j["parts"], j["established_frame"]) for j in s["joints"]] == [(1, [2, 3], 3)]
+    assert s["joints"][0]["position"] == pytest.approx(seq.joints[4, 0].tolist())
+    jrows = read_rows(out / "joints.csv")[1:]
+    assert [(int(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in jrows] == [(3, 1, 2, 3), (4, 1, 2, 3)]
+    np.testing.assert_allclose([[float(r[4]), float(r[5])] for r in jrows], seq.joints[3:5, 0], atol=1e-6)
+    prow = read_rows(out / "parts.csv")[1:]
+    assert [(int(r[0]), int(r[1])) for r in prow] == [(0, 1), (1, 1), (2, 2), (2, 3), (3, 2), (3, 3), (4, 2), (4, 3)]
+    # the labels follow the parts' outlines: part 2 on link 1, part 3 on link 2
+    for f in range(2, 5):
+        lab = read_label(out / "labels" / f"{f:04d}.png")
+        truth = seq.labels[f]
+        both = (lab > 0) & (truth > 0)
+        assert set(np.unique(lab).tolist()) == {0, 2, 3}
+        assert np.mean(lab[both] - 1 == truth[both]) > 0.9
+    # the overlay marks the joint: a dark dot ringed in white at the elbow
+    ov = cv2.cvtColor(read_label(out / "overlay" / "0004.png"), cv2.COLOR_BGR2RGB)
+    x, y = np.rint(seq.joints[4, 0]).astype(int)
+    assert ov[y, x].max() < 40
+    cmp = compare_to_ground_truth(seq, out)
+    assert cmp.joints[0].true_joint == 0 and cmp.joints[0].mean_error < 1e-6
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        assert plot_run(out).is_file()
+    assert result.summary == s
+
+
+def test_tracker_failure_is_an_internal_error(seq, tmp_path, monkeypatch):
+    """A ValueError inside the tracker is not the user's fault: RuntimeError, outputs kept."""
+    import torch_artseg.pipeline as pipeline
+
+    class Failing(_ScriptedTracker):
+        def step(self, points):
+            if self.frame == 0:
+                raise ValueError("diverged")
+            return super().step(points)
+
+    monkeypatch.setattr(_ScriptedTracker, "seq", seq)
+    monkeypatch.setattr(pipeline, "ArticulatedTracker", Failing)
+    with pytest.raises(RuntimeError, match="frame 1.*diverged"):
+        run_sequence(seq.frames[:3], tmp_path / "out", spacing=5.0)
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    validate_summary(s)
+    assert s["frames"] == 1 and "diverged" in s["error"]
+    assert (tmp_path / "out" / "labels" / "0000.png").is_file()
+    assert not (tmp_path / "out" / "labels" / "0001.png").exists()

@@ -1,0 +1,287 @@
+"""The ``artseg`` command line.
+
+::
+
+    artseg fit INPUT --out DIR [--masks DIR] [--max-parts N] [--quiet] [--debug]
+    artseg demo [--out DIR] [--sequence arm|finger|rod] [--seed S] [--frames T]
+
+``fit`` runs active part decomposition on a folder of frames or a video and writes the
+results folder of DESIGN.md section 6 (``summary.json``, ``parts.csv``, ``joints.csv``,
+``labels/``, ``overlay/``). ``demo`` renders a built-in synthetic sequence into
+``DIR/frames``, runs the same pipeline into ``DIR``, plots the parameters over time into
+``DIR/parameters.png`` and compares the result with the ground truth.
+
+Exit codes: 0 success; 2 bad input or usage (the message is printed as
+``artseg: error: ...``, never a traceback), also after an interrupt; 1 an unexpected
+internal error (``--debug`` shows its traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["main", "build_parser"]
+
+PROG = "artseg"
+SEQUENCES = ("arm", "finger", "rod")
+
+
+class _UsageError(Exception):
+    """Bad command-line values found after parsing (reported with exit code 2)."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return v
+
+
+def _frames_count(text: str) -> int:
+    v = _positive_int(text)
+    if v < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 frames, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``artseg`` argument parser (sub-commands ``fit`` and ``demo``)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no summary")
+    common.add_argument("--debug", action="store_true",
+                        help="debug logging; show the traceback of any error")
+    tuning = argparse.ArgumentParser(add_help=False)
+    g = tuning.add_argument_group("tracker options")
+    g.add_argument("--max-parts", type=_positive_int, default=None, metavar="N",
+                   help="most parts the object may be split into (default: 6)")
+    g.add_argument("--iterations", type=_positive_int, default=None, metavar="N",
+                   help="fitting steps per round and frame (default: 12; fewer is faster, coarser)")
+    g.add_argument("--samples", type=_positive_int, default=None, metavar="N",
+                   help="points sampled on each part model (default: 128)")
+    g.add_argument("--spacing", type=_positive_float, default=None, metavar="PX",
+                   help="distance between contour points in pixels (default: perimeter/300, "
+                        "clipped to [1, 3])")
+
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Active part decomposition, shape and motion estimation of an articulated "
+                    "object seen in a sequence of frames (Kakadiaris, Metaxas & Bajcsy 1994).",
+        parents=[common],
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    fit = sub.add_parser(
+        "fit", parents=[common, tuning], help="fit a folder of frames or a video",
+        description="Segment the object in every frame, decompose it into parts, find the joints "
+                    "and write the results folder (summary.json, parts.csv, joints.csv, labels/, "
+                    "overlay/).",
+    )
+    fit.add_argument("input", metavar="FRAMES_OR_VIDEO",
+                     help="a folder of frames (PNG/JPG..., sorted by name) or a video file")
+    fit.add_argument("--out", "-o", required=True, metavar="DIR", help="results folder")
+    fit.add_argument("--masks", metavar="DIR", default=None,
+                     help="folder of silhouette masks, one per frame (nonzero = object); "
+                          "default: separate the object from the background automatically")
+    demo = sub.add_parser(
+        "demo", parents=[common, tuning], help="run on a built-in synthetic sequence",
+        description="Render a synthetic articulated sequence into DIR/frames, fit it into DIR, "
+                    "plot the parameters into DIR/parameters.png and compare with the ground truth.",
+    )
+    demo.add_argument("--out", "-o", default="artseg_demo", metavar="DIR",
+                      help="results folder (default: artseg_demo)")
+    demo.add_argument("--sequence", choices=SEQUENCES, default="finger",
+                      help="arm: 2-link robot arm; finger: 3-link finger (default); "
+                           "rod: an elastic rod that bends without joints")
+    demo.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    demo.add_argument("--frames", type=_frames_count, default=60, metavar="T",
+                      help="number of frames (default 60)")
+    return parser
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _options(args):
+    from .segmentation.tracker import TrackerOptions
+
+    changes = {}
+    if args.max_parts is not None:
+        changes["max_parts"] = args.max_parts
+    if args.iterations is not None:
+        changes["iterations"] = args.iterations
+    if args.samples is not None:
+        if args.samples < 8:
+            raise _UsageError(f"--samples: expected at least 8 points, got {args.samples}")
+        changes["n_samples"] = args.samples
+    return dataclasses.replace(TrackerOptions(), **changes)
+
+
+def _run(frames, out: Path, args, masks=None):
+    from tqdm import tqdm
+
+    from .pipeline import run_sequence
+
+    bar = tqdm(total=len(frames), unit="frame", desc=PROG, file=sys.stderr,
+               disable=args.quiet, leave=False, dynamic_ncols=True)
+    try:
+        return run_sequence(frames, out, masks=masks, options=_options(args), spacing=args.spacing,
+                            progress=lambda i, n: bar.update(1))
+    finally:
+        bar.close()
+
+
+def _fmt_xy(xy) -> str:
+    if not xy or any(v is None for v in xy):
+        return "n/a"
+    return f"({xy[0]:.1f}, {xy[1]:.1f})"
+
+
+def _print_summary(result, out: Path) -> None:
+    s = result.summary
+    w, h = s["image_size"]
+    print(f"{PROG}: fitted {s['frames']} frames ({w}x{h}) in {result.seconds:.1f} s "
+          f"({result.frames_per_second:.2f} frames/s)")
+    ids = ", ".join(str(p["id"]) for p in s["parts"])
+    print(f"  parts: {len(s['parts'])}" + (f" (ids {ids})" if ids else ""))
+    if s["splits"]:
+        for sp in s["splits"]:
+            print(f"  split: frame {sp['frame']}: part {sp['part']} -> parts {sp['into'][0]}, {sp['into'][1]}")
+    else:
+        print("  splits: none")
+    if s["joints"]:
+        for j in s["joints"]:
+            a, b = j["parts"]
+            print(f"  joint {j['id']}: parts {a}-{b}, established at frame {j['established_frame']}, "
+                  f"last position {_fmt_xy(j.get('position'))} px")
+    else:
+        print("  joints: none established")
+    print(f"  results: {out}/ (summary.json, parts.csv, joints.csv, labels/, overlay/)")
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def _cmd_fit(args) -> int:
+    from .io import open_frames, open_masks
+
+    frames = open_frames(args.input)
+    masks = None
+    if args.masks is not None:
+        masks = open_masks(args.masks, expected_count=len(frames), image_size=frames.image_size)
+    out = Path(args.out)
+    result = _run(frames, out, args, masks=masks)
+    if not args.quiet:
+        _print_summary(result, out)
+    return 0
+
+
+def _render(name: str, frames: int, seed: int):
+    from .data import elastic_rod, finger_3link, robot_arm_2link
+
+    fn = {"arm": robot_arm_2link, "finger": finger_3link, "rod": elastic_rod}[name]
+    return fn(frames=frames, seed=seed)
+
+
+def _cmd_demo(args) -> int:
+    from .io import open_frames
+    from .pipeline import compare_to_ground_truth, plot_run, write_synthetic_frames
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"output path '{out}' exists and is not a folder")
+    say = (lambda *a: None) if args.quiet else print
+    say(f"{PROG}: rendering the synthetic '{args.sequence}' sequence ({args.frames} frames, seed {args.seed})")
+    seq = _render(args.sequence, args.frames, args.seed)
+    frames_dir = out / "frames"
+    if frames_dir.is_dir():  # frames of an earlier demo run
+        for p in frames_dir.glob("[0-9][0-9][0-9][0-9]*.png"):
+            p.unlink()
+    write_synthetic_frames(seq, frames_dir)
+    result = _run(open_frames(frames_dir), out, args)
+    plot = None
+    try:
+        plot = plot_run(out)
+    except ImportError as exc:
+        print(f"{PROG}: warning: no plot: {exc}", file=sys.stderr)
+    if args.quiet:
+        return 0
+    _print_summary(result, out)
+    cmp = compare_to_ground_truth(seq, out)
+    print("ground truth:")
+    print(f"  parts: {cmp.true_parts} true, {cmp.found_parts} found")
+    if not cmp.joints:
+        print(f"  joints: {cmp.true_joints} true, none established")
+    for m in cmp.joints:
+        if m.true_joint is None:
+            print(f"  joint {m.joint}: no true joint left to match (spurious)")
+        else:
+            print(f"  joint {m.joint} ~ true joint {m.true_joint + 1}: error {m.mean_error:.1f} px mean "
+                  f"over {m.frames} frames, {m.last_error:.1f} px at the last frame")
+    print("look at:")
+    print(f"  {out / 'overlay'}/  the frames with the fitted parts and joints drawn")
+    if plot is not None:
+        print(f"  {plot}  the parts' angles, bending, fit error and the joints over time")
+    print(f"  {frames_dir}/  the input frames")
+    return 0
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def _error(message: str) -> None:
+    print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``artseg`` command line; returns the exit code (see the module docstring)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error already printed by argparse
+        return int(exc.code) if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    debug = bool(getattr(args, "debug", False))
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING,
+                        format=f"{PROG}: %(levelname)s: %(name)s: %(message)s")
+    command = {"fit": _cmd_fit, "demo": _cmd_demo}[args.command]
+    from .io import InputError
+
+    try:
+        return command(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        out = getattr(args, "out", None)
+        _error("interrupted" + (f"; the finished frames' results are in '{out}'" if out else ""))
+        return 2
+    except (InputError, _UsageError, OSError, ValueError) as exc:
+        if debug:
+            raise
+        msg = str(exc) or type(exc).__name__
+        if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:
+            msg = f"{msg}: '{exc.filename}'"
+        _error(msg)
+        return 2
+    except Exception as exc:  # an internal error: one line, the traceback with --debug
+        if debug:
+            raise
+        _error(f"internal error ({type(exc).__name__}: {exc}); run again with --debug for the traceback")
+        return 1

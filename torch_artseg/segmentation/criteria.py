@@ -1,0 +1,157 @@
+"""Split criteria of the active part decomposition (seed §3, DESIGN.md §3).
+
+All three are needed to split a part:
+
+1. **error of fit**: the rms distance of the part's data to the part fitted with
+   global deformations only has grown above its own baseline (the rms of the
+   part's first frames), by a margin relative to the part's half-width;
+2. **bending**: the magnitude of the bending angle ``b0 (b2 - b1)`` and its rate
+   of change over recent frames are above thresholds;
+3. **kink**: the data's first derivative (the contour's tangent direction) is
+   discontinuous inside the bending zone: the turning of the contour within a
+   window of about one half-width is a large fraction of the whole bend. A
+   smoothly bending elastic object spreads its turning over the bend's length
+   and never passes this test; an articulated one concentrates it at the joint.
+
+Thresholds are relative to the part's size (half-width ``a0 a1``), never pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import torch
+from torch import Tensor
+
+from .._checks import check_floating, check_shape
+
+__all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_strength", "evaluate_split"]
+
+
+@dataclass(frozen=True)
+class SplitThresholds:
+    """Thresholds of the three criteria (angles in radians, others relative to size).
+
+    error_margin: criterion 1 holds when ``rms > error_ratio * baseline + error_margin * half_width``.
+    bend_angle / bend_rate: criterion 2 holds when ``|theta| >= bend_angle`` and its mean
+    absolute change per frame over ``rate_window`` frames is ``>= bend_rate``.
+    kink_window: turning window, in half-widths; kink_min / kink_fraction: criterion 3 holds when
+    the largest turning in the bending zone is ``>= max(kink_min, kink_fraction * |theta|)``.
+    tip_margin: data within this many half-widths of the part's ends are not examined for kinks.
+    """
+
+    error_ratio: float = 1.1
+    error_margin: float = 0.01
+    bend_angle: float = math.radians(10.0)
+    bend_rate: float = math.radians(0.3)
+    rate_window: int = 3
+    kink_window: float = 1.0
+    kink_min: float = math.radians(9.0)
+    kink_fraction: float = 0.5
+    tip_margin: float = 1.5
+
+
+class CriteriaReport(NamedTuple):
+    """Outcome of :func:`evaluate_split` for one part.
+
+    error, bending, kink: whether each criterion holds; split: all three;
+    rms, baseline: error of fit now and its baseline; theta: bending angle
+    (radians); rate: mean |d theta| per frame; turning: the largest turning in
+    the bending zone (radians); kink_y: model-frame y (undeformed) of that datum.
+    """
+
+    error: bool
+    bending: bool
+    kink: bool
+    split: bool
+    rms: float
+    baseline: float
+    theta: float
+    rate: float
+    turning: float
+    kink_y: float
+
+
+def contour_turning(points: Tensor, window: float) -> Tensor:
+    """Turning angle of a closed, ordered contour over an arc window.
+
+    For each point ``p_i`` the angle between the chord to the point ``window``
+    (arc length) ahead and the chord from the point ``window`` behind, in
+    ``(-pi, pi]``: a sharp corner gives its full angle, a smooth curve of
+    curvature ``k`` about ``k * window``.
+
+    Args:
+        points: ``(N, 2)`` ordered closed contour, roughly uniform spacing.
+        window: arc length of each chord (same units as the points).
+
+    Returns:
+        ``(N,)`` signed turning angles (radians).
+    """
+    check_shape(points, ("N", 2), "points")
+    check_floating(points, "points")
+    N = points.shape[0]
+    if N < 8:
+        raise ValueError(f"points: expected at least 8 contour points, got {N}")
+    seg = (torch.roll(points, -1, 0) - points).norm(dim=-1)
+    spacing = float(seg.mean().clamp_min(1e-12))
+    k = int(min(max(1, round(window / spacing)), N // 4))
+    fwd = torch.roll(points, -k, 0) - points
+    bwd = points - torch.roll(points, k, 0)
+    cross = bwd[:, 0] * fwd[:, 1] - bwd[:, 1] * fwd[:, 0]
+    dot = (bwd * fwd).sum(-1)
+    return torch.atan2(cross, dot)
+
+
+def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_length: float,
+                  half_width: float, thresholds: SplitThresholds = SplitThresholds(),
+                  weights: Tensor | None = None) -> tuple[float, float]:
+    """Largest |turning| of the data inside a part's bending zone and where it is.
+
+    Args:
+        points: ``(N, 2)`` the object's ordered contour.
+        model_y: ``(N,)`` undeformed model-frame y of each datum's nearest model point.
+        b1, b2: the bending zone; half_length, half_width: the part's ``a0 a2`` and ``a0 a1``.
+        weights: ``(N,)`` the part's force weights; data with weight < 0.5 are ignored.
+
+    Returns:
+        ``(turning, y)``: the largest absolute turning (radians) and the model y there
+        (``(0.0, nan)`` when no datum is in the zone).
+    """
+    w = thresholds.kink_window * half_width
+    turn = contour_turning(points, w).abs()
+    lo = max(b1 - half_width, -half_length + thresholds.tip_margin * half_width)
+    hi = min(b2 + half_width, half_length - thresholds.tip_margin * half_width)
+    inside = (model_y >= lo) & (model_y <= hi)
+    if weights is not None:
+        inside = inside & (weights >= 0.5)
+    if not bool(inside.any()):
+        return 0.0, float("nan")
+    t = turn.masked_fill(~inside, -1.0)
+    i = int(t.argmax())
+    return float(turn[i]), float(model_y[i])
+
+
+def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,
+                   turning: float, kink_y: float, thresholds: SplitThresholds = SplitThresholds()) -> CriteriaReport:
+    """Combine the three criteria for one part (see the module docstring).
+
+    Args:
+        rms: error of fit now (global deformations only); baseline: the part's baseline rms.
+        theta_history: bending angles of the part's recent frames, oldest first (radians);
+            the last one is now.
+        half_width: ``a0 a1`` of the part; turning, kink_y: from :func:`kink_strength`.
+
+    Returns:
+        :class:`CriteriaReport`.
+    """
+    th = thresholds
+    theta = float(theta_history[-1]) if len(theta_history) else 0.0
+    err = rms > th.error_ratio * baseline + th.error_margin * half_width
+    hist = list(theta_history)[-(th.rate_window + 1):]
+    rate = (abs(hist[-1] - hist[0]) / (len(hist) - 1)) if len(hist) >= 2 else 0.0
+    bend = abs(theta) >= th.bend_angle and rate >= th.bend_rate
+    kink = turning >= max(th.kink_min, th.kink_fraction * abs(theta))
+    return CriteriaReport(bool(err), bool(bend), bool(kink), bool(err and bend and kink), float(rms),
+                          float(baseline), theta, float(rate), float(turning), float(kink_y))

@@ -1,0 +1,521 @@
+"""The per-frame state machine of active part decomposition (seed §3, DESIGN.md §3).
+
+``fit -> monitor -> split -> fit two -> joint``, one frame at a time:
+
+1. every live part is warm-started from its motion prediction and all parts
+   are fitted together to the frame's contour, each datum pulling every part
+   with the fuzzy weights of :func:`~torch_artseg.fitting.fuzzy.fuzzy_weights`
+   (orphan data near a joint are shared), established joints held by
+   point-to-point constraints;
+2. each part is monitored with the three split criteria
+   (:mod:`~torch_artseg.segmentation.criteria`);
+3. a part that meets all three is replaced by two parts initialised from its
+   fixed and relocation zones (the bent centreline on either side of the kink);
+4. the joint between the two new parts is located from their motions over the
+   following frames (seed eq. 8, :func:`~torch_artseg.segmentation.joints.solve_joint`),
+   declared *established* once the relative rotation determines it, then
+   refined frame by frame by a Kalman filter.
+
+The tracker works on contour points; reading frames and writing results is
+done by :mod:`torch_artseg.pipeline`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from .._checks import check_finite, check_floating, check_shape
+from ..fitting.correspondence import closest_points
+from ..fitting.fit import FitOptions, fit_model, init_from_moments
+from ..fitting.fuzzy import fuzzy_weights
+from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
+from ..geometry.rotations import angle_to_matrix, matrix_to_angle, wrap_angle
+from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_points
+from ..tracking.ekf import GaussianState, ekf_update
+from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
+from .joints import solve_joint
+
+__all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker", "cat_params"]
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Options of :class:`ArticulatedTracker` (relative to part size where it matters).
+
+    thresholds: split criteria. min_age: frames a part is tracked before it may split;
+    baseline_frames: frames whose median rms is the part's baseline error. max_parts:
+    upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
+    Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
+    overlap: how far (in half-widths) each new part extends past the kink.
+    joint_min_rotation: relative rotation (radians) over the joint's frames needed to
+    establish it; joint_max_residual: its residual bound in half-widths.
+    joint_stiffness: constraint stiffness per unit of data weight. joint_noise: the
+    Kalman filter's measurement noise in half-widths.
+    """
+
+    thresholds: SplitThresholds = SplitThresholds()
+    min_age: int = 3
+    baseline_frames: int = 3
+    max_parts: int = 6
+    rounds: int = 2
+    iterations: int = 12
+    n_samples: int = 128
+    fuzzifier: float = 2.0
+    overlap: float = 0.5
+    joint_min_rotation: float = math.radians(20.0)
+    joint_max_residual: float = 0.25
+    joint_stiffness: float = 0.05
+    joint_noise: float = 0.1
+    robust_scale: float = 1.0
+    shape_frames: int = 2
+    velocity_damping: float = 0.7
+
+
+@dataclass
+class Part:
+    """A live part: its id, lineage, parameters (one item) and monitoring history."""
+
+    id: int
+    parent: int | None
+    created_frame: int
+    params: PartParams
+    prev: PartParams | None = None
+    rms_history: list = field(default_factory=list)
+    theta_history: list = field(default_factory=list)
+    report: CriteriaReport | None = None
+
+    @property
+    def age(self) -> int:
+        return len(self.rms_history)
+
+    def baseline(self, n: int) -> float:
+        h = self.rms_history[:n] if self.rms_history else [0.0]
+        return float(torch.tensor(h).median())
+
+
+@dataclass
+class Joint:
+    """A joint between parts ``a`` and ``b``: ``p_a``, ``p_b`` in each part's model frame."""
+
+    id: int
+    a: int
+    b: int
+    created_frame: int
+    p_a: Tensor
+    p_b: Tensor
+    established_frame: int | None = None
+    state: GaussianState | None = None
+    frames: list = field(default_factory=list)  # (R_a, c_a, R_b, c_b) per frame since creation
+    residual: float = float("nan")
+    side_a: int = 1  # which end zone of part a holds the joint (+1 relocation, -1 fixed)
+    side_b: int = -1
+
+    @property
+    def established(self) -> bool:
+        return self.established_frame is not None
+
+
+class SplitEvent(NamedTuple):
+    """A split: at ``frame`` part ``part`` was replaced by ``into = (a, b)``."""
+
+    frame: int
+    part: int
+    into: tuple[int, int]
+
+
+class FrameState(NamedTuple):
+    """What the tracker knows after a frame.
+
+    parts: live parts (id order); params: :class:`PartParams` of the live parts stacked
+    (B = number of parts); joints: established joints as ``(joint, x)`` with ``x (d,)``
+    world position; weights: ``(B, N)`` force weights of the data; rms: ``(B,)``;
+    split: the :class:`SplitEvent` of this frame or None.
+    """
+
+    frame: int
+    parts: list
+    params: PartParams
+    joints: list
+    weights: Tensor
+    rms: Tensor
+    split: SplitEvent | None
+
+
+def cat_params(ps: list[PartParams]) -> PartParams:
+    """Concatenate single- or multi-item :class:`PartParams` along the batch."""
+    def cat(ts):
+        return None if ts[0] is None else torch.cat(ts, 0)
+
+    return PartParams(
+        Pose(cat([p.pose.translation for p in ps]), cat([p.pose.rotation for p in ps])),
+        Shape(*(cat([getattr(p.shape, n) for p in ps]) for n in Shape._fields)),
+        GlobalDeformation(*(cat([getattr(p.deformation, n) for p in ps]) for n in GlobalDeformation._fields)),
+        None,
+    )
+
+
+def _extrapolate(cur: PartParams, prev: PartParams | None, damping: float) -> PartParams:
+    """Damped constant-velocity prediction of the pose (shape and bending are kept)."""
+    if prev is None:
+        return cur
+    dc = cur.pose.translation - prev.pose.translation
+    da = wrap_angle(cur.pose.rotation - prev.pose.rotation)
+    return cur._replace(pose=Pose(cur.pose.translation + damping * dc, cur.pose.rotation + damping * da))
+
+
+def _frame_of(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
+    """World frame ``(R (B, 2, 2), c (B, 2))`` of a part, or of one of its end zones.
+
+    ``side = 0``: the model frame. ``side = -1`` / ``+1``: the rigid frame of the fixed
+    (``y <= b1``) / relocation (``y >= b2``) zone, which moves rigidly whatever the
+    bending: a joint at that end of the part is tracked in that frame. From eq. (2),
+    the zone maps ``p -> M (p - (0, b)) + t`` with ``M = [[cos th, sin th], [-sin th, cos th]]``,
+    ``th = b0 (b - y0)``, ``t = ((1 - cos th)/b0, y0 + sin th / b0)``.
+    """
+    R, c = params.rotation_matrix(), params.pose.translation
+    if side == 0:
+        return R, c
+    g = params.deformation
+    b = g.b1 if side < 0 else g.b2
+    y0 = 0.5 * (g.b1 + g.b2)
+    sarm = b - y0
+    th = g.b0 * sarm
+    co, si = torch.cos(th), torch.sin(th)
+    M = torch.stack([torch.stack([co, si], -1), torch.stack([-si, co], -1)], -2)
+    t = torch.stack([sarm * safe_versinc(th), y0 + sarm * safe_sinc(th)], -1)
+    off = t - M[..., :, 1] * b.unsqueeze(-1)
+    Re = R @ M
+    ce = c + (R @ off.unsqueeze(-1)).squeeze(-1)
+    return Re, ce
+
+
+class ArticulatedTracker:
+    """Active part decomposition of a planar articulated object from contour points.
+
+    Args:
+        options: :class:`TrackerOptions`.
+        dtype, device: of the computation (default float64 on CPU).
+
+    Call :meth:`step` once per frame with that frame's contour; read
+    :attr:`parts`, :attr:`joints`, :attr:`splits`.
+    """
+
+    def __init__(self, *, options: TrackerOptions = TrackerOptions(), dtype: torch.dtype = torch.float64,
+                 device=None) -> None:
+        self.options = options
+        self.dtype, self.device = dtype, device
+        self.parts: list[Part] = []
+        self.joints: list[Joint] = []
+        self.splits: list[SplitEvent] = []
+        self._next_part = 1
+        self._next_joint = 1
+        self.frame = -1
+
+    # ------------------------------------------------------------------ fitting
+    def _joint_energy(self, ids: list[int], n_data: Tensor):
+        est = [j for j in self.joints if j.established]
+        if not est:
+            return None
+        k = self.options.joint_stiffness * n_data
+        index = {pid: i for i, pid in enumerate(ids)}
+
+        def energy(model: PartModel) -> Tensor:
+            e = torch.zeros_like(model.a0)
+            for j in est:
+                ia, ib = index[j.a], index[j.b]
+                Ra, ca = _frame_of(model.params, j.side_a)
+                Rb, cb = _frame_of(model.params, j.side_b)
+                xa = ca[ia] + Ra[ia] @ j.p_a
+                xb = cb[ib] + Rb[ib] @ j.p_b
+                gap = 0.5 * (xa - xb).square().sum() * torch.minimum(k[ia], k[ib])
+                e = e + gap * (torch.nn.functional.one_hot(torch.tensor(ia), len(ids))
+                               + torch.nn.functional.one_hot(torch.tensor(ib), len(ids))).to(e.dtype)
+            return e
+
+        return energy
+
+    def _fit(self, points: Tensor, init: PartParams, ids: list[int]) -> tuple[PartModel, Tensor, Tensor]:
+        o = self.options
+        K = init.pose.translation.shape[0]
+        N = points.shape[0]
+        data = points.unsqueeze(0).expand(K, N, 2)
+        model = PartModel.from_params(init, n_nodes=None)
+        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
+        fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
+                           robust_scale=o.robust_scale)
+        weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
+        # a part's shape adapts during its first frames, then is held (rigid parts)
+        rigid = torch.tensor([self.part(pid).age >= o.shape_frames and self.part(pid).parent is not None
+                              for pid in ids], device=points.device)
+        fixed = {n: rigid for n in ("a1", "a2", "eps", "taper")} if bool(rigid.any()) else None
+        for _ in range(o.rounds if K > 1 else 1):
+            if K > 1:
+                with torch.no_grad():
+                    weights = self._assign(points, model, ids, u_s)
+            extra = self._joint_energy(ids, weights.sum(-1))
+            fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
+        with torch.no_grad():
+            samples = model(u_s)
+            corr = closest_points(data, samples)
+            if K > 1:
+                weights = self._assign(points, model, ids, u_s)
+            rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
+        return model, weights, rms
+
+    def _assign(self, points: Tensor, model: PartModel, ids: list[int], u_s: Tensor) -> Tensor:
+        """Force weights ``(K, N)``: each datum belongs to the part whose axis it is
+        nearest (as the seed's fixed / relocation zone data), except the *orphan* data
+        around a joint, which are shared by the joint's two parts with fuzzy weights."""
+        o = self.options
+        p = model.params.detach()
+        R, c = _frame_of(p)
+        hw = (p.shape.a0 * p.shape.a1)
+        hl = p.half_length()
+        q = ((points.unsqueeze(0) - c.unsqueeze(1)).unsqueeze(-2) * R.transpose(-1, -2).unsqueeze(1)).sum(-1)
+        reach = (hl - hw).clamp_min(0.0).unsqueeze(-1)
+        yc = torch.maximum(torch.minimum(q[..., 1], reach), -reach)
+        sd = torch.sqrt(q[..., 0].square() + (q[..., 1] - yc).square()) - hw.unsqueeze(-1)  # (K, N)
+        K = sd.shape[0]
+        weights = torch.nn.functional.one_hot(sd.argmin(0), K).T.to(points.dtype)
+        index = {pid: i for i, pid in enumerate(ids)}
+        corr = None
+        for j in self.joints:
+            if j.a not in index or j.b not in index:
+                continue
+            ia, ib = index[j.a], index[j.b]
+            Ra, ca = _frame_of(p, j.side_a)
+            Rb, cb = _frame_of(p, j.side_b)
+            xj = 0.5 * (ca[ia] + Ra[ia] @ j.p_a + cb[ib] + Rb[ib] @ j.p_b)
+            r = (1.0 + o.overlap) * float(torch.minimum(hw[ia], hw[ib]))
+            orphan = (points - xj).norm(dim=-1) < r
+            if not bool(orphan.any()):
+                continue
+            if corr is None:
+                corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), model(u_s))
+            pair = torch.stack([corr.sq_dist[ia], corr.sq_dist[ib]], -1)[orphan]
+            fw = fuzzy_weights(pair, fuzzifier=o.fuzzifier)
+            weights[:, orphan] = 0.0
+            weights[ia, orphan] = fw[:, 0]
+            weights[ib, orphan] = fw[:, 1]
+        return weights
+
+    # ------------------------------------------------------------------ public
+    def step(self, points: Tensor) -> FrameState:
+        """Process the next frame's contour.
+
+        Args:
+            points: ``(N, 2)`` ordered closed contour of the object (pixels), N >= 16.
+
+        Returns:
+            :class:`FrameState`.
+        """
+        check_shape(points, ("N", 2), "points")
+        check_floating(points, "points")
+        check_finite(points, "points")
+        if points.shape[0] < 16:
+            raise ValueError(f"points: expected at least 16 contour points, got {points.shape[0]}")
+        points = points.to(dtype=self.dtype, device=self.device)
+        self.frame += 1
+        t = self.frame
+        if not self.parts:
+            p0 = init_from_moments(points.unsqueeze(0))
+            self.parts.append(Part(self._next_part, None, t, p0))
+            self._next_part += 1
+        init = cat_params([_extrapolate(p.params, p.prev, self.options.velocity_damping) for p in self.parts])
+        ids = [p.id for p in self.parts]
+        model, weights, rms = self._fit(points, init, ids)
+        self._store(model, rms)
+        split = self._monitor(points, model, weights, t)
+        if split is not None:
+            init = cat_params([p.params for p in self.parts])
+            ids = [p.id for p in self.parts]
+            model, weights, rms = self._fit(points, init, ids)
+            self._store(model, rms, record=False)
+        self._update_joints(t)
+        params = cat_params([p.params for p in self.parts])
+        joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
+        return FrameState(t, list(self.parts), params, joints, weights, rms, split)
+
+    def _store(self, model: PartModel, rms: Tensor, *, record: bool = True) -> None:
+        fitted = model.params.detach()
+        for i, part in enumerate(self.parts):
+            new = fitted.select(slice(i, i + 1))
+            if record or not part.rms_history:
+                part.prev = part.params if record else None
+                part.rms_history.append(float(rms[i]))
+                part.theta_history.append(float(new.bending_angle()[0]))
+            else:
+                part.rms_history[-1] = float(rms[i])
+            part.params = new
+
+    # ------------------------------------------------------------------ monitor / split
+    def _monitor(self, points: Tensor, model: PartModel, weights: Tensor, t: int) -> SplitEvent | None:
+        o = self.options
+        if len(self.parts) + 1 > o.max_parts:
+            return None
+        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
+        with torch.no_grad():
+            sm = model.sample(o.n_samples, with_normals=False)
+            corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points)
+        best = None
+        for i, part in enumerate(self.parts):
+            p = part.params
+            hw = float(p.shape.a0[0] * p.shape.a1[0])
+            hl = float(p.half_length()[0])
+            my = torch.gather(sm.model_y[i], 0, corr.index[i])
+            # the corner at a known joint is not a new kink: ignore the data around it
+            wi = weights[i].clone()
+            reach = (o.thresholds.kink_window + o.overlap + 1.0) * hw
+            for j in self.joints:
+                if part.id in (j.a, j.b):
+                    xj = self._joint_point(j, part.id)
+                    wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
+            turning, ky = kink_strength(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
+                                        half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi)
+            rep = evaluate_split(rms=part.rms_history[-1], baseline=part.baseline(o.baseline_frames),
+                                 theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
+                                 thresholds=o.thresholds)
+            part.report = rep
+            if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
+                continue
+            if rep.split and (best is None or rep.turning > best[1].turning):
+                best = (i, rep)
+        del u_s
+        if best is None:
+            return None
+        return self._split(best[0], best[1].kink_y, t)
+
+    def _split(self, i: int, kink_y: float, t: int) -> SplitEvent:
+        o = self.options
+        part = self.parts[i]
+        p = part.params
+        dtype, dev = p.pose.translation.dtype, p.pose.translation.device
+        L = p.half_length()
+        hw = p.shape.a0 * p.shape.a1
+        ys = torch.stack([-L[0], torch.as_tensor(kink_y, dtype=dtype, device=dev), L[0]])
+        axis = torch.stack([torch.zeros_like(ys), ys], -1).unsqueeze(0)  # (1, 3, 2) centreline samples
+        g = p.deformation
+        bent = piecewise_bend(axis, g.b0, g.b1, g.b2)
+        R, c = _frame_of(p)
+        world = c.unsqueeze(1) + (bent.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)  # (1, 3, 2)
+        end_a, knot, end_b = world[0, 0], world[0, 1], world[0, 2]
+        ov = o.overlap * hw[0]
+        children = []
+        for start, stop in ((end_a, knot), (knot, end_b)):
+            d = stop - start
+            length = d.norm().clamp_min(1e-6)
+            u = d / length
+            # extend each new part past the kink by the overlap
+            if start is knot:
+                start = start - ov * u
+            else:
+                stop = stop + ov * u
+            centre = 0.5 * (start + stop)
+            half = 0.5 * (stop - start).norm()
+            angle = torch.atan2(-u[0], u[1]).reshape(1)
+            one = torch.ones(1, dtype=dtype, device=dev)
+            half1 = half.reshape(1)
+            children.append(PartParams(
+                Pose(centre.reshape(1, 2), angle),
+                Shape(one, (hw / p.shape.a0).reshape(1), half1, None, p.shape.eps.clone()),
+                GlobalDeformation(torch.zeros(1, dtype=dtype, device=dev), torch.zeros(1, dtype=dtype, device=dev),
+                                  -0.35 * half1, 0.35 * half1), None))
+        ida, idb = self._next_part, self._next_part + 1
+        self._next_part += 2
+        pa = Part(ida, part.id, t, children[0])
+        pb = Part(idb, part.id, t, children[1])
+        self.parts[i:i + 1] = [pa, pb]
+        # joints of the old part move to the child holding them
+        for j in self.joints:
+            for side in ("a", "b"):
+                if getattr(j, side) != part.id:
+                    continue
+                xw = self._joint_point(j, part.id)
+                y_in_parent = float((R[0].T @ (xw - c[0]))[1])
+                child, cp = (pa, children[0]) if y_in_parent < kink_y else (pb, children[1])
+                Rc, cc = _frame_of(cp)
+                local = Rc[0].T @ (xw - cc[0])
+                new_side = 1 if float(local[1]) > 0 else -1
+                Rz, cz = _frame_of(cp, new_side)
+                local = Rz[0].T @ (xw - cz[0])
+                setattr(j, side, child.id)
+                if side == "a":
+                    j.p_a, j.side_a = local, new_side
+                else:
+                    j.p_b, j.side_b = local, new_side
+                j.state = None if j.state is None else GaussianState(
+                    torch.cat([j.p_a, j.p_b]), j.state.P)
+                j.frames = []
+        Ra, ca = _frame_of(children[0], 1)
+        Rb, cb = _frame_of(children[1], -1)
+        self.joints.append(Joint(self._next_joint, ida, idb, t, Ra[0].T @ (knot - ca[0]), Rb[0].T @ (knot - cb[0])))
+        self._next_joint += 1
+        ev = SplitEvent(t, part.id, (ida, idb))
+        self.splits.append(ev)
+        return ev
+
+    # ------------------------------------------------------------------ joints
+    def part(self, pid: int) -> Part:
+        for p in self.parts:
+            if p.id == pid:
+                return p
+        raise KeyError(pid)
+
+    def _joint_point(self, j: Joint, pid: int) -> Tensor:
+        """World position of joint ``j`` as carried by part ``pid``."""
+        side = j.side_a if pid == j.a else j.side_b
+        R, c = _frame_of(self.part(pid).params, side)
+        return c[0] + R[0] @ (j.p_a if pid == j.a else j.p_b)
+
+    def joint_position(self, j: Joint) -> Tensor:
+        """World position ``(d,)``: midpoint of the joint's point on each part."""
+        return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
+
+    def _update_joints(self, t: int) -> None:
+        o = self.options
+        for j in self.joints:
+            pa, pb = self.part(j.a), self.part(j.b)
+            Ra, ca = _frame_of(pa.params, j.side_a)
+            Rb, cb = _frame_of(pb.params, j.side_b)
+            j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
+            hw = float(torch.minimum(pa.params.shape.a0 * pa.params.shape.a1,
+                                     pb.params.shape.a0 * pb.params.shape.a1)[0])
+            if not j.established:
+                if len(j.frames) < 3:
+                    continue
+                R0 = torch.stack([f[0] for f in j.frames])
+                c0 = torch.stack([f[1] for f in j.frames])
+                R1 = torch.stack([f[2] for f in j.frames])
+                c1 = torch.stack([f[3] for f in j.frames])
+                rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
+                spread = float(wrap_angle(rel - rel[0]).abs().max())
+                if spread < o.joint_min_rotation:
+                    continue
+                sol = solve_joint(R0, c0, R1, c1)
+                j.residual = float(sol.residual)
+                if j.residual > o.joint_max_residual * hw:
+                    continue
+                j.p_a, j.p_b = sol.p0, sol.p1
+                A = torch.cat([torch.cat([R0, -R1], -1)], 0).reshape(-1, 4)
+                sigma2 = max(j.residual, o.joint_noise * hw) ** 2
+                P = sigma2 * torch.linalg.inv(A.T @ A + 1e-9 * torch.eye(4, dtype=A.dtype))
+                j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
+                j.established_frame = t
+            else:
+                if j.state is None:
+                    sigma2 = (o.joint_noise * hw) ** 2
+                    j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
+                                            torch.eye(4, dtype=ca.dtype, device=ca.device) * sigma2 * 4)
+                H = torch.cat([Ra[0], -Rb[0]], -1)
+                z = cb[0] - ca[0]
+                Rm = torch.eye(2, dtype=z.dtype, device=z.device) * (o.joint_noise * hw) ** 2
+                Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
+                pred = GaussianState(j.state.x, j.state.P + Q)
+                res = ekf_update(pred, z, None, Rm, H=H)
+                j.state = res.state
+                j.p_a, j.p_b = j.state.x[:2], j.state.x[2:]
