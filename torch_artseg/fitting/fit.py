@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
 import torch
-import torch.autograd.forward_ad as fwAD
 from torch import Tensor
 
 from .._checks import check_finite, check_floating, check_shape
@@ -203,22 +202,50 @@ def _replace(p: PartParams, name: str, value: Tensor) -> PartParams:
 _ALIASES = {"translation": "translation", "rotation": "rotation"}
 
 
+def _fd_step(name: str, half_length: Tensor) -> Tensor:
+    p = _LENGTH_POWER.get(name, 0)
+    return 1e-5 * half_length ** p
+
+
 def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str]) -> Tensor:
     """``(B, N, d, P)`` Jacobian of the model points at ``u_corr`` w.r.t. the named
-    global parameters (flattened per item, in order), by forward-mode AD."""
+    global parameters (flattened per item, in order), by central differences
+    evaluated in one batched call (it only sets the damping, a preconditioner)."""
     base = model.params.detach()
-    cols = []
+    B = base.pose.translation.shape[0]
+    hl = base.half_length()
+    plus, minus, steps = [], [], []
     for name in names:
         val = getattr(model, name).detach()
-        flat = val.reshape(val.shape[0], -1)
+        flat = val.reshape(B, -1)
+        h = _fd_step(name, hl)
+        # b1 is only ever moved down and b2 up, so that b1 <= b2 holds
+        shift = {"b1": -1.0, "b2": 1.0}.get(name, 0.0)
         for k in range(flat.shape[1]):
-            tan = torch.zeros_like(flat)
-            tan[:, k] = 1.0
-            with fwAD.dual_level():
-                dual = fwAD.make_dual(val, tan.reshape(val.shape))
-                out = part_points(_replace(base, name, dual), u_corr, fem=model.fem)
-                cols.append(fwAD.unpack_dual(out).tangent)
-    return torch.stack(cols, -1)
+            for sign, bucket in ((1.0, plus), (-1.0, minus)):
+                v = flat.clone()
+                v[:, k] = v[:, k] + (sign + shift) * h
+                bucket.append(_replace(base, name, v.reshape(val.shape)))
+            steps.append(h)
+    P = len(steps)
+    stacked = _stack_params(plus + minus)  # (2 P B) items, parameter-major
+    u_rep = u_corr.repeat(2 * P, *([1] * (u_corr.dim() - 1)))
+    x = part_points(stacked, u_rep, fem=model.fem).reshape(2, P, B, *u_corr.shape[1:2], -1)
+    h = torch.stack(steps, 0).reshape(P, B, 1, 1)
+    J = (x[0] - x[1]) / (2.0 * h)  # (P, B, N, d)
+    return J.permute(1, 2, 3, 0)
+
+
+def _stack_params(ps: list[PartParams]) -> PartParams:
+    def cat(ts):
+        return None if ts[0] is None else torch.cat(ts, 0)
+
+    return PartParams(
+        Pose(*(cat([getattr(p.pose, n) for p in ps]) for n in Pose._fields)),
+        Shape(*(cat([getattr(p.shape, n) for p in ps]) for n in Shape._fields)),
+        GlobalDeformation(*(cat([getattr(p.deformation, n) for p in ps]) for n in GlobalDeformation._fields)),
+        cat([p.local for p in ps]),
+    )
 
 
 def _polyline_normals(samples: Tensor, index: Tensor) -> Tensor:

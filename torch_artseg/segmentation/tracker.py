@@ -72,7 +72,8 @@ class TrackerOptions:
     joint_stiffness: float = 0.05
     joint_noise: float = 0.1
     robust_scale: float = 1.0
-    shape_frames: int = 2
+    shape_frames: int = 0
+    bending_stiffness: float = 0.002
     velocity_damping: float = 0.7
 
 
@@ -217,15 +218,18 @@ class ArticulatedTracker:
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
-    def _joint_energy(self, ids: list[int], n_data: Tensor):
+    def _prior_energy(self, ids: list[int], n_data: Tensor):
+        """Energies added to the data forces: a bending stiffness (global deformations
+        cost energy, seed's framework) and the point-to-point joint constraints."""
         est = [j for j in self.joints if j.established]
-        if not est:
-            return None
         k = self.options.joint_stiffness * n_data
+        kb = self.options.bending_stiffness * n_data
         index = {pid: i for i, pid in enumerate(ids)}
 
         def energy(model: PartModel) -> Tensor:
-            e = torch.zeros_like(model.a0)
+            hl = (model.a0 * model.a2).detach()
+            theta = model.b0 * (model.b2 - model.b1)
+            e = 0.5 * kb * (hl * theta).square()
             for j in est:
                 ia, ib = index[j.a], index[j.b]
                 Ra, ca = _frame_of(model.params, j.side_a)
@@ -257,7 +261,7 @@ class ArticulatedTracker:
             if K > 1:
                 with torch.no_grad():
                     weights = self._assign(points, model, ids, u_s)
-            extra = self._joint_energy(ids, weights.sum(-1))
+            extra = self._prior_energy(ids, weights.sum(-1))
             fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
         with torch.no_grad():
             samples = model(u_s)
@@ -429,13 +433,15 @@ class ArticulatedTracker:
         self._next_part += 2
         pa = Part(ida, part.id, t, children[0])
         pb = Part(idb, part.id, t, children[1])
+        held = {(j.id, side): self._joint_point(j, part.id) for j in self.joints for side in ("a", "b")
+                if getattr(j, side) == part.id}
         self.parts[i:i + 1] = [pa, pb]
         # joints of the old part move to the child holding them
         for j in self.joints:
             for side in ("a", "b"):
                 if getattr(j, side) != part.id:
                     continue
-                xw = self._joint_point(j, part.id)
+                xw = held[(j.id, side)]
                 y_in_parent = float((R[0].T @ (xw - c[0]))[1])
                 child, cp = (pa, children[0]) if y_in_parent < kink_y else (pb, children[1])
                 Rc, cc = _frame_of(cp)
