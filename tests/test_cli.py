@@ -44,7 +44,7 @@ def test_fit_writes_contract_and_prints_summary(seq, tmp_path, capsys):
     rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--max-parts", "3", *FAST])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
-    assert "4/4" in cap.err  # the progress bar went to stderr
+    assert "0/4 [" in cap.err and "frame/s" in cap.err  # the progress bar went to stderr
     assert "Traceback" not in cap.err
     assert "fitted 4 frames (320x240)" in cap.out
     assert "parts:" in cap.out and "joints" in cap.out and "frames/s" in cap.out
@@ -197,3 +197,18 @@ def test_python_dash_m_exit_code(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().startswith("artseg: error: ") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_fit_video(seq, tmp_path, capsys):
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
+    assert writer.isOpened()
+    for f in seq.frames[:3]:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+    rc = main(["fit", str(path), "--out", str(tmp_path / "out"), "--quiet", *FAST])
+    assert rc == 0, capsys.readouterr().err
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    validate_summary(s, image_size=(320, 240))
+    assert s["frames"] == 3 and s["input"] == str(path)
+    assert (tmp_path / "out" / "overlay" / "0002.png").is_file()

@@ -69,14 +69,18 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--quiet", "-q", action="store_true", help="no progress bar, no summary")
     common.add_argument("--debug", action="store_true",
                         help="debug logging; show the traceback of any error")
+    from .segmentation.tracker import TrackerOptions
+
+    defaults = TrackerOptions()
     tuning = argparse.ArgumentParser(add_help=False)
     g = tuning.add_argument_group("tracker options")
     g.add_argument("--max-parts", type=_positive_int, default=None, metavar="N",
-                   help="most parts the object may be split into (default: 6)")
+                   help=f"most parts the object may be split into (default: {defaults.max_parts})")
     g.add_argument("--iterations", type=_positive_int, default=None, metavar="N",
-                   help="fitting steps per round and frame (default: 12; fewer is faster, coarser)")
+                   help=f"fitting steps per round and frame (default: {defaults.iterations}; "
+                        "fewer is faster, coarser)")
     g.add_argument("--samples", type=_positive_int, default=None, metavar="N",
-                   help="points sampled on each part model (default: 128)")
+                   help=f"points sampled on each part model (default: {defaults.n_samples})")
     g.add_argument("--spacing", type=_positive_float, default=None, metavar="PX",
                    help="distance between contour points in pixels (default: perimeter/300, "
                         "clipped to [1, 3])")
@@ -85,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Active part decomposition, shape and motion estimation of an articulated "
                     "object seen in a sequence of frames (Kakadiaris, Metaxas & Bajcsy 1994).",
-        parents=[common],
+        epilog="Run 'artseg COMMAND --help' for a command's options. Exit codes: 0 success, "
+               "2 bad input or usage, 1 internal error.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

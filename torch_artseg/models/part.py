@@ -454,8 +454,11 @@ class PartModel(nn.Module):
     def project_(self) -> None:
         """Project parameters back into their valid ranges (in place).
 
-        Sizes and squareness stay positive, quaternions unit, ``b1 <= b2``
-        inside the part, ``|taper| < 0.9``. Called by the fitter after each step.
+        Sizes and squareness stay positive, quaternions unit, ``|taper| < 0.9``,
+        and the bending zone ``b1 <= b2`` stays in the part's interior: at least
+        ``min(2 w, L/2)`` from either end (``L = a0 a2`` the half-length, ``w =
+        a0 a1`` the half-width), so that a bend is never absorbed by the rounded
+        ends. Called by the fitter after each step.
         """
         for a in (self.a0, self.a1, self.a2, self.a3):
             if a is not None:
@@ -463,7 +466,8 @@ class PartModel(nn.Module):
         self.eps.clamp_(0.1, 2.0)
         self.taper.clamp_(-0.9, 0.9)
         L = self.a0 * self.a2
-        self.b1.copy_(torch.maximum(torch.minimum(self.b1, L), -L))
-        self.b2.copy_(torch.maximum(torch.minimum(self.b2, L), self.b1))
+        inner = L - torch.minimum(2.0 * self.a0 * self.a1, 0.5 * L)
+        self.b1.copy_(torch.maximum(torch.minimum(self.b1, inner), -inner))
+        self.b2.copy_(torch.maximum(torch.minimum(self.b2, inner), self.b1))
         if self.dim == 3:
             self.rotation.copy_(normalize_quaternion(self.rotation))

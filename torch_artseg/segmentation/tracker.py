@@ -69,7 +69,7 @@ class TrackerOptions:
     overlap: float = 0.5
     joint_min_rotation: float = math.radians(20.0)
     joint_max_residual: float = 0.25
-    joint_stiffness: float = 0.05
+    joint_stiffness: float = 0.01
     joint_noise: float = 0.1
     robust_scale: float = 1.0
     shape_frames: int = 0

@@ -1,0 +1,149 @@
+"""Reproduce the paper's finger / robot-arm experiments on synthetic sequences.
+
+For each sequence (2-link arms, 3-link fingers, random 2- and 3-link chains of
+varied lengths, widths, colours and lighting, and elastic rods as the negative
+control) this runs the whole pipeline (:func:`torch_artseg.pipeline.run_sequence`,
+frames -> silhouettes -> contours -> tracker -> results folder) and measures,
+against the ground truth:
+
+- parts: number of parts alive at the end (truth: the number of links);
+- joint_err_median_px: median distance of each established joint to its true
+  joint over the frames it is reported (joints matched by mean distance);
+- label_acc_last_quarter: fraction of true object pixels whose label is the
+  right part over the last quarter of the frames (found parts matched to true
+  links by largest overlap, one to one);
+- split_delay: for each true joint, frame of the split that created it minus
+  the frame its angle reached 15 degrees (the target is <= 8);
+- fps: frames per second of the whole run (I/O included).
+
+Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
+runs a small subset. Figures like the paper's Fig. 5 are the overlay images
+in each run's folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torch_artseg.data import elastic_rod, finger_3link, random_chain, robot_arm_2link
+from torch_artseg.io import open_frames
+from torch_artseg.pipeline import run_sequence, write_synthetic_frames
+
+
+def _read_png_labels(folder: Path, n: int) -> np.ndarray:
+    import cv2  # experiments may use OpenCV directly
+
+    return np.stack([cv2.imread(str(folder / f"{t:04d}.png"), cv2.IMREAD_UNCHANGED) for t in range(n)])
+
+
+def label_accuracy(true: np.ndarray, found: np.ndarray) -> float:
+    """Accuracy over true object pixels after matching found ids to true ids by overlap."""
+    tids = [t for t in np.unique(true) if t != 0]
+    fids = [f for f in np.unique(found) if f != 0]
+    pairs = sorted(((int(((true == t) & (found == f)).sum()), t, f) for t in tids for f in fids), reverse=True)
+    used_t, used_f, mapping = set(), set(), {}
+    for n, t, f in pairs:
+        if t in used_t or f in used_f or n == 0:
+            continue
+        mapping[f] = t
+        used_t.add(t)
+        used_f.add(f)
+    mapped = np.zeros_like(found)
+    for f, t in mapping.items():
+        mapped[found == f] = t
+    obj = true != 0
+    return float((mapped[obj] == true[obj]).mean()) if obj.any() else float("nan")
+
+
+def joint_errors(seq, out: Path) -> list[float]:
+    rows = list(csv.DictReader(open(out / "joints.csv")))
+    if not rows or seq.joints.shape[1] == 0:
+        return []
+    by_joint: dict[int, list[tuple[int, float, float]]] = {}
+    for r in rows:
+        by_joint.setdefault(int(r["joint"]), []).append((int(r["frame"]), float(r["x"]), float(r["y"])))
+    meds, used = [], set()
+    cands = []
+    for jid, pts in by_joint.items():
+        f = np.array([p[0] for p in pts])
+        xy = np.array([[p[1], p[2]] for p in pts])
+        for k in range(seq.joints.shape[1]):
+            d = np.linalg.norm(xy - seq.joints[f, k], axis=-1)
+            cands.append((float(d.mean()), jid, k, float(np.median(d))))
+    for mean, jid, k, med in sorted(cands):
+        if jid in used or k in used:
+            continue
+        used.add(jid)
+        used.add(k)
+        meds.append(med)
+    return meds
+
+
+def split_delays(seq, summary: dict) -> list[int]:
+    bends = seq.bend_frame(math.radians(15.0)) if seq.joints.shape[1] else []
+    splits = sorted(s["frame"] for s in summary["splits"])
+    return [int(s - b) for s, b in zip(splits, sorted(int(b) for b in bends))]
+
+
+def sequences(quick: bool):
+    seeds = [0, 1] if quick else [0, 1, 2, 3]
+    for s in seeds:
+        yield f"arm_s{s}", robot_arm_2link(seed=s)
+        yield f"finger_s{s}", finger_3link(seed=s)
+    for s in ([10] if quick else [10, 11, 12]):
+        yield f"chain2_s{s}", random_chain(2, seed=s)
+        yield f"chain3_s{s}", random_chain(3, seed=s)
+    for s in ([0] if quick else [0, 1]):
+        yield f"rod_s{s}", elastic_rod(seed=s)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default="experiments/out/decomposition")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    root = Path(args.out)
+    rows = []
+    for name, seq in sequences(args.quick):
+        run_dir = root / name
+        frames_dir = run_dir / "frames"
+        write_synthetic_frames(seq, frames_dir)
+        res = run_sequence(open_frames(frames_dir), run_dir / "result")
+        out = run_dir / "result"
+        summary = json.loads((out / "summary.json").read_text())
+        T = seq.frames.shape[0]
+        labels = _read_png_labels(out / "labels", T)
+        q = slice(T - T // 4, T)
+        acc = label_accuracy(seq.labels[q], labels[q])
+        jerr = joint_errors(seq, out)
+        row = dict(sequence=name, true_parts=seq.n_links, parts=len(summary["parts"]),
+                   joints_found=len(summary["joints"]),
+                   joint_err_median_px=";".join(f"{e:.2f}" for e in jerr),
+                   label_acc_last_quarter=round(acc, 4),
+                   split_delay=";".join(str(d) for d in split_delays(seq, summary)),
+                   fps=round(res.frames_per_second, 2))
+        rows.append(row)
+        print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    root.mkdir(parents=True, exist_ok=True)
+    path = Path("experiments/out/decomposition.csv") if args.out == ap.get_default("out") else root / "decomposition.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
