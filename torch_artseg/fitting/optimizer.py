@@ -121,14 +121,14 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             self._save_grads()
         E0 = self._energy
         active = ~self.converged
+        scale_b = self.dt * active.to(self.dt.dtype)
         # propose q + dt D^-1 (f_q - K q) = q - dt D^-1 grad E
         with torch.no_grad():
-            for g, p in self._params():
+            steps, _ = self._directions(scale_b)
+            for _, p in self._params():
                 self.state[p]["q0"] = p.detach().clone()
-            for g in self.param_groups:
-                for p, step in self._group_steps(g):
-                    scale = self._bview(self.dt * active.to(self.dt.dtype), p)
-                    p.sub_(scale * step)
+            for p, step in steps:
+                p.sub_(self._bview(scale_b, p) * step)
             if self.project is not None:
                 self.project()
         with torch.enable_grad():
@@ -146,26 +146,69 @@ class PhysicsOptimizer(torch.optim.Optimizer):
                     st["g0"] = torch.where(okv, p.grad, st["g0"])
             e_new = torch.where(ok, e1, E0)
             tol = self.rtol * e_new.abs() + self.atol
+            if self.adaptive:
+                grown = torch.where(self.accepted, self.dt * self.grow, self.dt * self.shrink)
+                self.dt = torch.where(active, grown.clamp(self.dt_min, self.dt_max), self.dt)
             # dt-independent convergence test: the preconditioned decrement
-            # g^T D^-1 g (the energy a unit step would remove) is small
-            rel = self._decrement(e_new.shape[0]) <= tol
+            # g^T D^-1 g (the energy a unit step would remove; over the
+            # coordinates that ``project`` leaves free) is small
+            _, dec = self._directions(self.dt * active.to(self.dt.dtype))
+            rel = dec <= tol
             # a rejected step whose energy change is within the tolerance also
-            # counts as quiet: the item is stationary to within rtol, e.g. where
-            # ``project`` clips the step (halving dt down to dt_min would only
-            # waste evaluations)
+            # counts as quiet: the item is stationary to within rtol
             flat = active & ~ok & torch.isfinite(e1) & ((e1 - E0).abs() <= self.rtol * E0.abs() + self.atol)
             self._quiet = torch.where((self.accepted & rel) | flat, self._quiet + 1,
                                       torch.where(self.accepted, torch.zeros_like(self._quiet), self._quiet))
-            if self.adaptive:
-                self.dt = torch.where(self.accepted, self.dt * self.grow, self.dt * self.shrink)
-                self.dt = torch.where(active, self.dt.clamp(self.dt_min, self.dt_max), self.dt)
             stuck = active & ~ok & (self.dt <= self.dt_min * 1.000001) if self.adaptive else torch.zeros_like(ok)
             self.converged = self.converged | (self._quiet >= self.patience) | stuck
             self._energy = e_new
         return e_new
 
-    def _group_steps(self, g: dict) -> list[tuple[Tensor, Tensor]]:
-        """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping)."""
+    @torch.no_grad()
+    def _directions(self, scale_b: Tensor) -> tuple[list[tuple[Tensor, Tensor]], Tensor]:
+        """Steps ``D^-1 grad`` per parameter and the per-item decrement ``(B,)``.
+
+        With ``project``, a trial step of ``scale_b`` (``dt`` per item) is
+        projected to find the coordinates that the projection holds back (at a
+        bound, pushed outwards: more than half of their move undone). Those are
+        decoupled from the others in a matrix damping (a projected Newton step,
+        which is a descent direction, unlike the projection of the full
+        coupled step) and left out of the decrement.
+        """
+        raw = [ps for g in self.param_groups for ps in self._group_steps(g)]
+        B = scale_b.shape[0]
+        held: dict[int, Tensor] = {}
+        if self.project is not None and raw:
+            saved = [p.detach().clone() for p, _ in raw]
+            moves = [self._bview(scale_b, p) * st for p, st in raw]
+            for (p, _), mv in zip(raw, moves):
+                p.sub_(mv)
+            self.project()
+            for (p, _), q0, mv in zip(raw, saved, moves):
+                undone = (p - (q0 - mv)).abs()
+                h = (undone > 0.5 * mv.abs()) & (mv != 0)
+                if bool(h.any()):
+                    held[id(p)] = h
+            for (p, _), q0 in zip(raw, saved):
+                p.copy_(q0)
+        steps = raw
+        if held:
+            steps = [ps for g in self.param_groups for ps in self._group_steps(g, held)]
+        dec = torch.zeros(B, dtype=scale_b.dtype, device=scale_b.device)
+        for p, st in steps:
+            term = self.state[p]["g0"] * st
+            if id(p) in held:
+                term = term.masked_fill(held[id(p)], 0.0)
+            dec = dec + term.reshape(B, -1).sum(-1).to(dec.dtype)
+        return steps, dec
+
+    def _group_steps(self, g: dict, held: dict[int, Tensor] | None = None) -> list[tuple[Tensor, Tensor]]:
+        """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping).
+
+        ``held`` maps ``id(p)`` to a bool mask of coordinates decoupled from
+        the rest of a matrix damping (their rows and columns are cut, their
+        diagonal kept).
+        """
         ps = [p for p in g["params"] if p.requires_grad and self.state[p].get("g0") is not None]
         if not ps:
             return []
@@ -173,6 +216,12 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         if g.get("matrix", False) and isinstance(D, Tensor):
             B = ps[0].shape[0]
             flat = torch.cat([self.state[p]["g0"].reshape(B, -1) for p in ps], -1)
+            if held and any(id(p) in held for p in ps):
+                cut = torch.cat([held.get(id(p), torch.zeros_like(p, dtype=torch.bool)).reshape(B, -1)
+                                 for p in ps], -1)
+                keep = (~cut).to(D.dtype)
+                diag = torch.diagonal(D, dim1=-2, dim2=-1)
+                D = D * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(diag * cut.to(D.dtype))
             L, info = torch.linalg.cholesky_ex(D)
             if bool((info != 0).any()):
                 raise ValueError("damping: expected symmetric positive definite (B, P, P) matrices")
@@ -184,16 +233,6 @@ class PhysicsOptimizer(torch.optim.Optimizer):
                 k += n
             return out
         return [(p, self.state[p]["g0"] / torch.as_tensor(D, dtype=p.dtype, device=p.device)) for p in ps]
-
-    def _decrement(self, B: int) -> Tensor:
-        dec = None
-        for g in self.param_groups:
-            for p, step in self._group_steps(g):
-                term = (self.state[p]["g0"] * step).reshape(B, -1).sum(-1)
-                dec = term if dec is None else dec + term
-        if dec is None:
-            return torch.zeros(B, dtype=self.dt.dtype, device=self.dt.device)
-        return dec
 
     def _as_batch(self, e: Tensor) -> Tensor:
         if not isinstance(e, Tensor):

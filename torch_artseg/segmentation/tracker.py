@@ -392,9 +392,9 @@ class ArticulatedTracker:
         del u_s
         if best is None:
             return None
-        return self._split(best[0], best[1].kink_y, t)
+        return self._split(best[0], best[1].kink_y, t, points)
 
-    def _split(self, i: int, kink_y: float, t: int) -> SplitEvent:
+    def _split(self, i: int, kink_y: float, t: int, points: Tensor) -> SplitEvent:
         o = self.options
         part = self.parts[i]
         p = part.params
@@ -429,6 +429,7 @@ class ArticulatedTracker:
                 Shape(one, (hw / p.shape.a0).reshape(1), half1, None, p.shape.eps.clone()),
                 GlobalDeformation(torch.zeros(1, dtype=dtype, device=dev), torch.zeros(1, dtype=dtype, device=dev),
                                   -0.35 * half1, 0.35 * half1), None))
+        children = [self._measure_width(ch, points) for ch in children]
         ida, idb = self._next_part, self._next_part + 1
         self._next_part += 2
         pa = Part(ida, part.id, t, children[0])
@@ -464,6 +465,19 @@ class ArticulatedTracker:
         ev = SplitEvent(t, part.id, (ida, idb))
         self.splits.append(ev)
         return ev
+
+    @staticmethod
+    def _measure_width(p: PartParams, points: Tensor) -> PartParams:
+        """Half-width of a new part from its side data: the median distance to its axis of
+        the data that project onto the axis' interior (fleshy parts differ in width)."""
+        R, c = _frame_of(p)
+        q = (points - c[0]) @ R[0]
+        hl, hw = float(p.half_length()[0]), float(p.shape.a0[0] * p.shape.a1[0])
+        side = (q[:, 1].abs() < hl - 2.0 * hw) & (q[:, 0].abs() < 2.0 * hw)
+        if int(side.sum()) < 8:
+            return p
+        w = q[side, 0].abs().median().clamp(0.5 * hw, 1.5 * hw)
+        return p._replace(shape=p.shape._replace(a1=(w / p.shape.a0[0]).reshape(1)))
 
     # ------------------------------------------------------------------ joints
     def part(self, pid: int) -> Part:
