@@ -1,0 +1,279 @@
+"""Tests of fit_part on synthetic contours generated with PartModel itself.
+
+Data: bent superellipse contours x = c + R T(e(u)), sampled at points equally
+spaced in arc length (like an image contour), plus isotropic Gaussian noise of
+standard deviation 1 % of the part's length ``L = 2 a0 a2`` per coordinate,
+from a seeded ``torch.Generator``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+
+import torch_artseg
+from torch_artseg.fitting.correspondence import closest_points
+from torch_artseg.fitting.fit import FitHistory, FitResult, fit_part
+from torch_artseg.models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_primitive
+
+F64 = torch.float64
+
+# torch's first forward-mode AD call loads jvp decompositions through torch.jit.script
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+
+
+def _true_params(B: int, *, seed: int, dtype=F64) -> PartParams:
+    """Random bent parts: L = 80..120 px, width 25-40 % of length, bend 0.4-1.0 rad over 80 % of L."""
+    g = torch.Generator().manual_seed(seed)
+
+    def U(lo, hi):
+        return (lo + (hi - lo) * torch.rand(B, generator=g, dtype=F64)).to(dtype)
+
+    a2 = U(40.0, 60.0)
+    sign = torch.where(torch.rand(B, generator=g) < 0.5, -1.0, 1.0).to(dtype)
+    b1, b2 = -0.4 * a2, 0.4 * a2
+    angle = U(0.4, 1.0) * sign
+    return PartParams(
+        Pose(torch.stack([U(80.0, 120.0), U(80.0, 120.0)], -1), U(-math.pi, math.pi)),
+        Shape(torch.ones_like(a2), a2 * U(0.25, 0.4), a2, None, U(0.45, 0.9)),
+        GlobalDeformation(torch.zeros_like(a2), angle / (b2 - b1), b1, b2), None)
+
+
+def _arclength_u(model: PartModel, N: int, dense: int = 4096) -> torch.Tensor:
+    """(B, N) contour parameters of N points equally spaced in arc length."""
+    dtype = model.translation.dtype
+    ud = contour_u(dense, dtype=dtype)
+    with torch.no_grad():
+        pts = model(ud)
+    seg = (torch.roll(pts, -1, 1) - pts).norm(dim=-1)
+    B = pts.shape[0]
+    s = torch.cat([torch.zeros(B, 1, dtype=dtype), seg.cumsum(-1)], -1)
+    ue = torch.cat([ud, ud[:1] + 2 * math.pi]).expand(B, -1).contiguous()
+    target = s[:, -1:] * torch.arange(N, dtype=dtype) / N
+    k = torch.searchsorted(s, target).clamp(1, dense)
+    s0, s1 = s.gather(1, k - 1), s.gather(1, k)
+    u0, u1 = ue.gather(1, k - 1), ue.gather(1, k)
+    u = u0 + (target - s0) / (s1 - s0) * (u1 - u0)
+    return torch.remainder(u + math.pi, 2 * math.pi) - math.pi
+
+
+def _contours(p: PartParams, N: int, *, sigma_rel: float, seed: int) -> torch.Tensor:
+    model = PartModel.from_params(p)
+    u = _arclength_u(model, N)
+    with torch.no_grad():
+        x = model(u)
+    g = torch.Generator().manual_seed(seed)
+    L = (2 * p.shape.a0 * p.shape.a2).reshape(-1, 1, 1)
+    return x + sigma_rel * L * torch.randn(x.shape, generator=g, dtype=F64).to(x.dtype)
+
+
+def _rms_to(params: PartParams, data: torch.Tensor, n: int = 2000) -> torch.Tensor:
+    with torch.no_grad():
+        pts = PartModel.from_params(params)(contour_u(n, dtype=data.dtype))
+        return closest_points(data, pts).sq_dist.mean(-1).sqrt()
+
+
+def _hausdorff(pa: PartParams, pb: PartParams, n: int = 1000) -> torch.Tensor:
+    u = contour_u(n, dtype=pa.pose.translation.dtype)
+    with torch.no_grad():
+        a, b = PartModel.from_params(pa)(u), PartModel.from_params(pb)(u)
+        return torch.maximum(closest_points(a, b).sq_dist.max(-1).values,
+                             closest_points(b, a).sq_dist.max(-1).values).sqrt()
+
+
+def _param_errors(fit: PartParams, true: PartParams) -> dict[str, torch.Tensor]:
+    """Errors modulo the model's symmetry: rotating by pi and negating b0 (and the zone) is the same shape."""
+    L = 2 * true.shape.a0 * true.shape.a2
+    flip = torch.cos(fit.pose.rotation - true.pose.rotation) < 0
+    sgn = torch.where(flip, -1.0, 1.0).to(L.dtype)
+    rot = torch.remainder(fit.pose.rotation - true.pose.rotation + math.pi / 2, math.pi) - math.pi / 2
+    fd, td = fit.deformation, true.deformation
+    return dict(
+        translation=(fit.pose.translation - true.pose.translation).norm(dim=-1) / L,
+        rotation=rot.abs(),
+        a1=(fit.shape.a0 * fit.shape.a1 / (true.shape.a0 * true.shape.a1) - 1).abs(),
+        a2=(fit.shape.a0 * fit.shape.a2 / (true.shape.a0 * true.shape.a2) - 1).abs(),
+        bend_angle=(sgn * fd.b0 * (fd.b2 - fd.b1) - td.b0 * (td.b2 - td.b1)).abs(),
+        b0=(sgn * fd.b0 / td.b0 - 1).abs(),
+    )
+
+
+# Tolerances of the recovery test (σ = 1 % of L per coordinate, N = 300 points):
+# contour within 1.5 % of L everywhere (Hausdorff), centre within 1 % of L,
+# orientation within 0.04 rad, semi-axes within 3 %, total bending angle within
+# 0.08 rad, curvature b0 within 35 % (the free bending zone [b1, b2] trades
+# curvature against zone length: the angle b0 (b2 - b1) is the well-determined
+# quantity), and an rms error no larger than that of the true parameters.
+TOL = dict(hausdorff=0.015, translation=0.01, rotation=0.04, a1=0.03, a2=0.03, bend_angle=0.08, b0=0.35)
+
+
+def _check_recovery(res: FitResult, p: PartParams, data: torch.Tensor, scale: float = 1.0) -> None:
+    L = 2 * p.shape.a0 * p.shape.a2
+    assert bool(res.converged.all())
+    assert torch.all(res.rms <= _rms_to(p, data) * (1 + 1e-3 * scale))
+    assert torch.all(_hausdorff(res.params, p) / L < TOL["hausdorff"] * scale)
+    for name, err in _param_errors(res.params, p).items():
+        assert torch.all(err < TOL[name] * scale), (name, err.tolist())
+
+
+def test_public_export():
+    assert torch_artseg.fit_part is fit_part
+
+
+def test_recovers_pose_size_and_bending_float64():
+    p = _true_params(4, seed=0)
+    data = _contours(p, 300, sigma_rel=0.01, seed=1)
+    res = fit_part(data)
+    assert isinstance(res, FitResult)
+    assert res.rms.shape == (4,) and res.params.pose.translation.dtype == F64
+    _check_recovery(res, p, data)
+    # the rms of the fit is the noise level (normal component of the noise ~ σ)
+    sigma = 0.01 * 2 * p.shape.a2
+    assert torch.all((res.rms / sigma - 1).abs() < 0.15)
+
+
+def test_recovers_pose_size_and_bending_float32():
+    p = _true_params(2, seed=2, dtype=torch.float32)
+    data = _contours(p, 300, sigma_rel=0.01, seed=3)
+    res = fit_part(data)
+    assert res.params.pose.translation.dtype == torch.float32 and res.rms.dtype == torch.float32
+    _check_recovery(res, p, data, scale=1.5)
+
+
+def test_batched_call_equals_separate_calls():
+    p = _true_params(3, seed=4)
+    data = _contours(p, 200, sigma_rel=0.01, seed=5)
+    batch = fit_part(data)
+    for i in range(3):
+        one = fit_part(data[i:i + 1])
+        for a, b in zip(_flat(batch.params), _flat(one.params)):
+            torch.testing.assert_close(a[i:i + 1], b, rtol=1e-7, atol=1e-7)
+        torch.testing.assert_close(batch.rms[i:i + 1], one.rms, rtol=1e-7, atol=1e-9)
+        assert int(batch.iterations[i]) == int(one.iterations[0])
+
+
+def _flat(p: PartParams) -> list[torch.Tensor]:
+    return [t for grp in (p.pose, p.shape, p.deformation) for t in grp if t is not None]
+
+
+@pytest.mark.parametrize("fill", [0.0, float("nan")])
+def test_mask_and_padding_equal_unpadded_fits(fill):
+    p = _true_params(2, seed=6)
+    full = _contours(p, 240, sigma_rel=0.01, seed=7)
+    short = full[1:, ::2].contiguous()  # the second item has 120 points
+    padded = torch.full_like(full, fill)
+    padded[0] = full[0]
+    padded[1, :120] = short[0]
+    mask = torch.zeros(2, 240, dtype=torch.bool)
+    mask[0] = True
+    mask[1, :120] = True
+    res = fit_part(padded, mask=mask)
+    ref0, ref1 = fit_part(full[:1]), fit_part(short)
+    for i, ref in ((0, ref0), (1, ref1)):
+        for a, b in zip(_flat(res.params), _flat(ref.params)):
+            torch.testing.assert_close(a[i:i + 1], b, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(res.rms[i:i + 1], ref.rms, rtol=1e-6, atol=1e-8)
+
+
+def _bumped(B: int, N: int, *, seed: int, height: float, width: float) -> tuple[torch.Tensor, PartParams]:
+    """Contours with a Gaussian bump (height, width relative to L) pushed out along the normal
+    in the middle of one long side; noise σ = 1 % of L."""
+    p = _true_params(B, seed=seed)
+    model = PartModel.from_params(p)
+    u = _arclength_u(model, N)
+    with torch.no_grad():
+        x = model(u)
+        h = 1e-5
+        tan = model(u + h) - model(u - h)
+    normal = torch.stack([tan[..., 1], -tan[..., 0]], -1)
+    normal = normal / normal.norm(dim=-1, keepdim=True)
+    y = part_primitive(p, u)[..., 1]
+    L = (2 * p.shape.a2).reshape(-1, 1)
+    side = u.abs() < math.pi / 2
+    bump = height * L * torch.exp(-0.5 * (y / (width * L)) ** 2) * side
+    g = torch.Generator().manual_seed(seed + 100)
+    noise = 0.01 * L.unsqueeze(-1) * torch.randn(x.shape, generator=g, dtype=F64)
+    return x + bump.unsqueeze(-1) * normal + noise, p
+
+
+def test_local_deformations_absorb_a_bump_and_stay_smooth():
+    data, p = _bumped(2, 240, seed=8, height=0.08, width=0.1)
+    L = 2 * p.shape.a2
+    sigma = 0.01 * L
+    opts = dict(max_iter=80)
+    glob = fit_part(data, **opts)
+    soft = fit_part(data, local=True, stiffness=(1e-3, 1e-4), **opts)
+    stiff = fit_part(data, local=True, stiffness=(1e-3, 1e-2), **opts)
+    # the global model cannot follow the bump; the local field takes it up to the noise level
+    assert torch.all(glob.rms > 1.25 * sigma)
+    assert torch.all(soft.rms < 0.8 * glob.rms)
+    assert torch.all(soft.rms < 1.05 * sigma)
+    assert torch.all(stiff.rms <= glob.rms * (1 + 1e-6))
+    # a stiffer rigidity w1 gives a smoother field: lower bending energy under a common measure
+    e_soft = soft.model.deformation_energy(w0=0.0, w1=1.0)
+    e_stiff = stiff.model.deformation_energy(w0=0.0, w1=1.0)
+    assert torch.all(e_stiff < e_soft)
+    # and the field is smooth: no oscillation away from the bump. Sample the normal
+    # displacement field densely and count its extrema: a smooth bump has few
+    uu = contour_u(720, dtype=F64).expand(2, -1)
+    for res in (soft, stiff):
+        d = res.model.fem.displacement(res.params.local, uu)
+        mag = d.norm(dim=-1)
+        assert torch.all(mag.max(-1).values < 0.15 * L)
+        far = (uu.abs() > 2.2) & (uu.abs() < math.pi - 0.3)  # the short ends of the part, away from the bump
+        assert torch.all(mag.masked_fill(~far, 0).max(-1).values < 0.03 * L.unsqueeze(-1).squeeze(-1))
+
+
+def test_history_to_csv(tmp_path):
+    p = _true_params(2, seed=9)
+    data = _contours(p, 150, sigma_rel=0.01, seed=10)
+    res = fit_part(data, log=True, max_iter=15)
+    assert isinstance(res.history, FitHistory)
+    path = tmp_path / "hist.csv"
+    res.history.to_csv(path)
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    with open(path) as fh:
+        header = fh.readline().strip()
+    assert header == "iteration,item,stage,data_energy,deformation_energy,rms,dt"
+    assert len(rows) > 0 and len(rows) % 2 == 0
+    assert {r["item"] for r in rows} == {"0", "1"}
+    assert {r["stage"] for r in rows} == {"global"}
+    for r in rows:
+        for k in ("data_energy", "deformation_energy", "rms", "dt"):
+            assert math.isfinite(float(r[k]))
+    # the last logged rms of each item is the result's
+    for b in range(2):
+        last = [r for r in rows if r["item"] == str(b)][-1]
+        assert float(last["rms"]) == pytest.approx(float(res.rms[b]), rel=1e-6)
+    assert fit_part(data, max_iter=2).history is None
+
+
+def test_input_errors():
+    p = _true_params(1, seed=11)
+    data = _contours(p, 50, sigma_rel=0.01, seed=12)
+    bad = data.clone()
+    bad[0, 7, 1] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        fit_part(bad)
+    with pytest.raises(ValueError, match="shape"):
+        fit_part(data[0])
+    with pytest.raises(ValueError, match="shape"):
+        fit_part(torch.cat([data, data[..., :1]], -1))
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_part(data[:, :2])
+    mask = torch.zeros(1, 50, dtype=torch.bool)
+    mask[0, :2] = True
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_part(data, mask=mask)
+    with pytest.raises(TypeError, match="bool"):
+        fit_part(data, mask=torch.ones(1, 50))
+    with pytest.raises(ValueError, match="mask"):
+        fit_part(data, mask=torch.ones(1, 49, dtype=torch.bool))
+    with pytest.raises(TypeError, match="floating"):
+        fit_part(data.long())
+    with pytest.raises(TypeError):
+        fit_part(data, not_an_option=1)

@@ -1,0 +1,71 @@
+import math
+
+import pytest
+import torch
+
+from torch_artseg.segmentation.criteria import (SplitThresholds, contour_turning, evaluate_split,
+                                                kink_strength)
+
+
+def _polyline(vertices, spacing=1.0):
+    pts = []
+    V = torch.tensor(vertices, dtype=torch.float64)
+    for a, b in zip(V, torch.roll(V, -1, 0)):
+        n = max(1, int((b - a).norm() / spacing))
+        t = torch.arange(n, dtype=torch.float64).unsqueeze(-1) / n
+        pts.append(a + t * (b - a))
+    return torch.cat(pts)
+
+
+def test_turning_square_corners_and_circle():
+    sq = _polyline([(0, 0), (40, 0), (40, 40), (0, 40)])
+    turn = contour_turning(sq, 4.0)
+    # four corners of 90 degrees, straight elsewhere
+    assert turn.abs().max() == pytest.approx(math.pi / 2, abs=1e-6)
+    assert int((turn.abs() > 1.0).sum()) <= 4 * 8
+    far = turn.abs()[torch.tensor([10, 30, 50, 70])]
+    assert torch.all(far < 1e-9)
+    # circle of radius 30: turning ~ window / radius (chord midpoints one window apart)
+    u = torch.arange(600, dtype=torch.float64) * (2 * math.pi / 600)
+    circ = 30 * torch.stack([torch.cos(u), torch.sin(u)], -1)
+    tc = contour_turning(circ, 4.0)
+    assert torch.allclose(tc.abs(), torch.full_like(tc, 4.0 / 30.0), rtol=0.05)
+
+
+def test_kink_strength_articulated_vs_smooth():
+    # a kinked centreline (two straight halves, 30 degrees) vs a smooth arc with the same turn
+    hw = 8.0
+    ang = math.radians(30)
+    # kinked outline: polygon of a bent bar (inner corner sharp)
+    kinked = _polyline([(-hw, -60), (hw, -60), (hw, 0),
+                        (hw + 60 * math.sin(ang), 60 * math.cos(ang)),
+                        (-hw + 60 * math.sin(ang), 60 * math.cos(ang) + 2 * hw * math.sin(ang) / 2), (-hw, 0)])
+    y = kinked[:, 1]
+    t_k, _ = kink_strength(kinked, y, b1=-20.0, b2=20.0, half_length=70.0, half_width=hw)
+    assert t_k > math.radians(20)
+    # smooth arc bar: radius 120 along the centreline, bend of 30 degrees over its length
+    s = torch.linspace(-60, 60, 240, dtype=torch.float64)
+    R = 60 / ang * 2
+    th = s / R
+    centre = torch.stack([R * (1 - torch.cos(th)), R * torch.sin(th)], -1)
+    nrm = torch.stack([torch.cos(th), -torch.sin(th)], -1)
+    outline = torch.cat([centre + hw * nrm, (centre - hw * nrm).flip(0)])
+    t_s, _ = kink_strength(outline, s.repeat(2), b1=-40.0, b2=40.0, half_length=60.0, half_width=hw)
+    assert t_s < math.radians(9)
+
+
+def test_evaluate_split_needs_all_three():
+    th = SplitThresholds()
+    hist = [0.0, 0.05, 0.15, 0.3]
+    base = dict(rms=0.8, baseline=0.3, theta_history=hist, half_width=10.0, turning=0.4, kink_y=3.0, thresholds=th)
+    assert evaluate_split(**base).split
+    assert not evaluate_split(**{**base, "rms": 0.3}).split  # no error growth
+    assert not evaluate_split(**{**base, "theta_history": [0.3, 0.3, 0.3, 0.3]}).split  # no bending rate
+    assert not evaluate_split(**{**base, "turning": 0.05}).split  # no kink (elastic)
+
+
+def test_turning_rejects_bad_input():
+    with pytest.raises(ValueError):
+        contour_turning(torch.zeros(5, 2, dtype=torch.float64), 1.0)
+    with pytest.raises(ValueError):
+        contour_turning(torch.zeros(20, 3, dtype=torch.float64), 1.0)

@@ -1,0 +1,58 @@
+"""Round trips: render a synthetic sequence, run the tracker on its contours, compare."""
+
+import numpy as np
+import pytest
+import torch
+
+from torch_artseg.data import elastic_rod, robot_arm_2link
+from torch_artseg.io import Segmenter, extract_contour
+from torch_artseg.segmentation.tracker import ArticulatedTracker
+
+
+def _run(seq, frames):
+    seg, tr = Segmenter(), ArticulatedTracker()
+    states = []
+    for t in range(frames):
+        s = seg.segment(seq.frames[t])
+        pts = extract_contour(s.mask, score=s.score, spacing=1.5)
+        states.append(tr.step(torch.from_numpy(pts)))
+    return tr, states
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_two_link_arm_split_and_joint():
+    seq = robot_arm_2link(seed=0, frames=45)
+    tr, states = _run(seq, 45)
+    assert len(tr.parts) == 2
+    assert len(tr.splits) == 1
+    bend15 = int(seq.bend_frame()[0])
+    # the split comes within 8 frames of the bend reaching 15 degrees
+    assert abs(tr.splits[0].frame - bend15) <= 8
+    errs = [float(np.linalg.norm(x.numpy() - seq.joints[s.frame, 0])) for s in states for _, x in s.joints]
+    assert errs, "the joint was never established"
+    assert float(np.median(errs)) < 2.5
+    # parts of a split carry their lineage
+    assert all(p.parent == tr.splits[0].part for p in tr.parts)
+
+
+def test_elastic_rod_never_splits():
+    seq = elastic_rod(seed=0, frames=45)
+    tr, _ = _run(seq, 45)
+    assert len(tr.parts) == 1 and not tr.splits
+
+
+def test_tracker_rejects_bad_points():
+    tr = ArticulatedTracker()
+    with pytest.raises(ValueError):
+        tr.step(torch.zeros(10, 2, dtype=torch.float64))
+    with pytest.raises(ValueError):
+        tr.step(torch.full((40, 2), float("nan"), dtype=torch.float64))
+    with pytest.raises(TypeError):
+        tr.step(torch.zeros(40, 2, dtype=torch.long))
