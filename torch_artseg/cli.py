@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "fewer is faster, coarser)")
     g.add_argument("--samples", type=_positive_int, default=None, metavar="N",
                    help=f"points sampled on each part model (default: {defaults.n_samples})")
+    g.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+                   help="CPU threads for torch (default: 1; the per-frame work is many small "
+                        "operations, which run fastest on one thread)")
     g.add_argument("--spacing", type=_positive_float, default=None, metavar="PX",
                    help="distance between contour points in pixels (default: perimeter/300, "
                         "clipped to [1, 3])")
@@ -268,6 +271,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format=f"{PROG}: %(levelname)s: %(name)s: %(message)s")
     command = {"fit": _cmd_fit, "demo": _cmd_demo}[args.command]
     from .io import InputError
+
+    import torch
+
+    torch.set_num_threads(args.threads)
 
     try:
         return command(args)

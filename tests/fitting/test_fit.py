@@ -216,15 +216,17 @@ def test_local_deformations_absorb_a_bump_and_stay_smooth():
     e_soft = soft.model.deformation_energy(w0=0.0, w1=1.0)
     e_stiff = stiff.model.deformation_energy(w0=0.0, w1=1.0)
     assert torch.all(e_stiff < e_soft)
-    # and the field is smooth: no oscillation away from the bump. Sample the normal
-    # displacement field densely and count its extrema: a smooth bump has few
+    # and the field is smooth, no oscillation at the element scale: the harmonics above
+    # n_nodes / 2 = 8 along the contour hold a tiny fraction of the field's energy
     uu = contour_u(720, dtype=F64).expand(2, -1)
-    for res in (soft, stiff):
+    hf = {}
+    for name, res in (("soft", soft), ("stiff", stiff)):
         d = res.model.fem.displacement(res.params.local, uu)
-        mag = d.norm(dim=-1)
-        assert torch.all(mag.max(-1).values < 0.15 * L)
-        far = (uu.abs() > 2.2) & (uu.abs() < math.pi - 0.3)  # the short ends of the part, away from the bump
-        assert torch.all(mag.masked_fill(~far, 0).max(-1).values < 0.03 * L.unsqueeze(-1).squeeze(-1))
+        assert torch.all(d.norm(dim=-1).max(-1).values < 0.15 * L)
+        power = torch.fft.rfft(d, dim=1).abs().square().sum(-1)
+        hf[name] = power[:, 9:].sum(-1) / power[:, 1:].sum(-1)
+    assert torch.all(hf["soft"] < 0.03)
+    assert torch.all(hf["stiff"] < hf["soft"])
 
 
 def test_history_to_csv(tmp_path):
