@@ -25,6 +25,16 @@ F64 = torch.float64
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Run the fits single-threaded: on a small, loaded machine intra-op threads of these
+    small tensors mostly wait on each other (tens of times slower); results are the same."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _true_params(B: int, *, seed: int, dtype=F64) -> PartParams:
     """Random bent parts: L = 80..120 px, width 25-40 % of length, bend 0.4-1.0 rad over 80 % of L."""
     g = torch.Generator().manual_seed(seed)
@@ -104,10 +114,10 @@ def _param_errors(fit: PartParams, true: PartParams) -> dict[str, torch.Tensor]:
 # Tolerances of the recovery test (σ = 1 % of L per coordinate, N = 300 points):
 # contour within 1.5 % of L everywhere (Hausdorff), centre within 1 % of L,
 # orientation within 0.04 rad, semi-axes within 3 %, total bending angle within
-# 0.08 rad, curvature b0 within 35 % (the free bending zone [b1, b2] trades
+# 0.08 rad, curvature b0 within 25 % (the free bending zone [b1, b2] trades
 # curvature against zone length: the angle b0 (b2 - b1) is the well-determined
 # quantity), and an rms error no larger than that of the true parameters.
-TOL = dict(hausdorff=0.015, translation=0.01, rotation=0.04, a1=0.03, a2=0.03, bend_angle=0.08, b0=0.35)
+TOL = dict(hausdorff=0.015, translation=0.01, rotation=0.04, a1=0.03, a2=0.03, bend_angle=0.08, b0=0.25)
 
 
 def _check_recovery(res: FitResult, p: PartParams, data: torch.Tensor, scale: float = 1.0) -> None:
@@ -264,7 +274,7 @@ def test_input_errors():
     with pytest.raises(ValueError, match="shape"):
         fit_part(data[0])
     with pytest.raises(ValueError, match="shape"):
-        fit_part(torch.cat([data, data[..., :1]], -1))
+        fit_part(torch.cat([data, data], -1))  # (B, N, 4)
     with pytest.raises(ValueError, match="at least 3"):
         fit_part(data[:, :2])
     mask = torch.zeros(1, 50, dtype=torch.bool)

@@ -17,6 +17,16 @@ F64 = torch.float64
 DTYPES = [torch.float32, torch.float64]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Single-threaded: on a small, loaded machine intra-op threads of these small tensors
+    mostly wait on each other; results are the same."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _params(B: int, dtype=F64, seed: int = 0) -> PartParams:
     g = torch.Generator().manual_seed(seed)
 

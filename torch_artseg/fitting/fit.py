@@ -131,6 +131,7 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
         :class:`PartParams` with ``local=None``.
     """
     mask = _valid_points(points, mask)
+    points = points.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
     w = mask.to(points.dtype).unsqueeze(-1)
     n = w.sum(1)
     c = (points * w).sum(1) / n
@@ -298,6 +299,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         :class:`FitResult`.
     """
     mask = _valid_points(points, mask)
+    points = points.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
     if points.shape[-1] != model.dim:
         raise ValueError(f"points: expected dimension {model.dim} for this model, got {points.shape[-1]}")
     if points.shape[0] != model.batch_size:
