@@ -52,6 +52,7 @@ from .io import (
 )
 from .io.results import SUMMARY_VERSION
 from .models.part import PartModel, contour_u, part_points
+from .segmentation.labels import label_pixels
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
 
 __all__ = [
@@ -434,7 +435,7 @@ def run_sequence(
             try:
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)))
                 outlines = _outlines(state, outline_points)
-                labels = labels_from_parts(mask, outlines)
+                labels = label_pixels(mask, tracker.axis_segments())
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:

@@ -63,8 +63,8 @@ class TrackerOptions:
     baseline_frames: int = 3
     max_parts: int = 6
     rounds: int = 2
-    iterations: int = 12
-    n_samples: int = 128
+    iterations: int = 6
+    n_samples: int = 96
     fuzzifier: float = 2.0
     overlap: float = 0.5
     joint_min_rotation: float = math.radians(20.0)
@@ -495,6 +495,28 @@ class ArticulatedTracker:
     def joint_position(self, j: Joint) -> Tensor:
         """World position ``(d,)``: midpoint of the joint's point on each part."""
         return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
+
+    def axis_segments(self) -> list:
+        """Each live part's capsule for labelling (:class:`~torch_artseg.segmentation.labels.AxisSegment`).
+
+        The axis runs along the model's y between ``-(a2 - a1)`` and ``a2 - a1``; an end
+        that carries a joint stops at the joint point instead.
+        """
+        from .labels import AxisSegment
+
+        out = []
+        for part in self.parts:
+            p = part.params
+            R, c = _frame_of(p)
+            hw = float(p.shape.a0[0] * p.shape.a1[0])
+            reach = max(float(p.half_length()[0]) - hw, 0.0)
+            ends = {-1: c[0] - reach * R[0][:, 1], 1: c[0] + reach * R[0][:, 1]}
+            for j in self.joints:
+                if part.id in (j.a, j.b):
+                    side = j.side_a if part.id == j.a else j.side_b
+                    ends[side] = self.joint_position(j)
+            out.append(AxisSegment(part.id, ends[-1].detach().cpu().numpy(), ends[1].detach().cpu().numpy(), hw))
+        return out
 
     def _update_joints(self, t: int) -> None:
         o = self.options
