@@ -50,7 +50,9 @@ from .io import (
     resample_contour,
     write_png,
 )
+from .io.appearance import ColourModel
 from .io.results import SUMMARY_VERSION
+from .io.silhouette import largest_component as _largest_component
 from .models.part import PartModel, contour_u, part_points
 from .segmentation.labels import label_pixels
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
@@ -362,6 +364,7 @@ def run_sequence(
     writer = ResultsWriter(out_dir, image_size=image_size, part_columns=PART_COLUMNS)
     seg = segmenter if segmenter is not None else Segmenter()
     tracker = ArticulatedTracker(options=options, dtype=dtype, device=device)
+    colours = ColourModel()
     start = time.perf_counter()
     state: FrameState | None = None
     n_done = 0
@@ -413,6 +416,11 @@ def run_sequence(
                 else:
                     s = seg.segment(frame, name=label)
                     mask, score = s.mask, s.score
+                    # an occluder in front of the object joins the silhouette: keep the
+                    # pixels of the object's colour (learnt from the labels so far)
+                    kept = colours.object_mask(frame, mask)
+                    if kept.sum() >= 0.2 * mask.sum():
+                        mask = _largest_component(kept)
                 # 2. contour
                 if spacing is None:
                     pts = extract_contour(mask, score=score, spacing=1.0)
@@ -440,6 +448,8 @@ def run_sequence(
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
+            if masks is None:
+                colours.update(frame, labels > 0)
             writer.write_frame(t, labels=labels, overlay=overlay)
             writer.add_part_rows(_part_rows(t, state))
             writer.add_joint_rows(_joint_rows(t, state))

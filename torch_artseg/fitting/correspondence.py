@@ -120,7 +120,7 @@ def _project_segment(p: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
-                   max_elements: int = 1 << 18, index: Tensor | None = None) -> Correspondence:
+                   max_elements: int = 1 << 17, index: Tensor | None = None) -> Correspondence:
     """Nearest point of each datum on each model.
 
     Args:
@@ -131,7 +131,7 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
         closed: nearest point on the closed polyline (default True); False
             returns the nearest sample itself (point clouds, 3D surfaces).
         max_elements: keyword-only bound on the ``B x chunk x M`` distance
-            blocks held at once (default ``2**18``); any value gives the same
+            blocks held at once (default ``2**17``); any value gives the same
             result.
         index: keyword-only optional ``(B, N)`` int64 sample indices from an
             earlier call (fixed or warm-started correspondences): the search

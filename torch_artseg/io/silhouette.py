@@ -37,7 +37,7 @@ import numpy as np
 
 from .frames import InputError
 
-__all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score"]
+__all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score", "largest_component"]
 
 _N_FINE = 20000  # pixels of the regular subgrid used for statistics and the first fit
 _N_FIT = 3000  # pixels of the regular subgrid used for the per-frame refit
@@ -503,3 +503,18 @@ def foreground_score(frame: np.ndarray, *, name: str | None = None, **options) -
     :func:`segment_foreground`.
     """
     return Segmenter(**options).segment(frame, name=name).score
+
+
+def largest_component(mask: np.ndarray, *, open_px: int = 1) -> np.ndarray:
+    """The largest 8-connected component of ``mask (H, W)`` after a morphological opening
+    of radius ``open_px`` (removes thin rims left where another object was cut away).
+
+    Returns:
+        ``bool (H, W)``; all False for an empty mask.
+    """
+    m = (np.asarray(mask) != 0).astype(np.uint8)
+    if open_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1, 2 * open_px + 1))
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+    kept, _ = _keep_components(m, 1.0)
+    return kept.astype(bool)

@@ -25,11 +25,17 @@ class AxisSegment(NamedTuple):
     half_width: float
 
 
-def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment]) -> np.ndarray:
+def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: float = 0.5) -> np.ndarray:
     """Label the pixels of ``mask (H, W) bool`` with the id of the nearest capsule.
 
+    Args:
+        mask: the silhouette (it may include an occluder's pixels).
+        segments: the parts' capsules.
+        margin: mask pixels farther than ``margin`` half-widths outside every capsule
+            belong to no part (an occluder, a shadow) and get 0 (default 0.5).
+
     Returns:
-        ``uint8 (H, W)``: 0 outside the mask, else a part id (ids must be 1..255).
+        ``uint8 (H, W)``: 0 outside the mask or the capsules, else a part id (1..255).
     """
     m = np.asarray(mask).astype(bool)
     if m.ndim != 2:
@@ -49,8 +55,10 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment]) -> np.ndarra
         ab = b - a
         t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
         d = np.linalg.norm(p - (a + t[:, None] * ab), axis=-1) - float(s.half_width)
+        d = d / max(float(s.half_width), 1e-12)  # in half-widths, comparable across parts
         better = d < best
         best[better] = d[better]
         lab[better] = int(s.part)
+    lab[best > margin] = 0
     out[ys, xs] = lab
     return out

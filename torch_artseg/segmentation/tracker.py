@@ -36,7 +36,8 @@ from ..fitting.fuzzy import fuzzy_weights
 from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
 from ..geometry.rotations import angle_to_matrix, matrix_to_angle, wrap_angle
 from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_points
-from ..tracking.ekf import GaussianState, ekf_update
+from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
+from ..tracking.gating import chi2_quantile
 from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
 from .joints import solve_joint
 
@@ -56,6 +57,12 @@ class TrackerOptions:
     establish it; joint_max_residual: its residual bound in half-widths.
     joint_stiffness: constraint stiffness per unit of data weight. joint_noise: the
     Kalman filter's measurement noise in half-widths.
+    gate_prob: chi-square gate of the data around each part's predicted contour (None:
+    no gating); data outside every part's gate exert no force (an occluder's edges).
+    pose_noise / motion_noise: the pose filter's measurement noise and process noise
+    (acceleration), in half-widths (translations) and in half-widths per half-length
+    (angles). coast_fraction: a part keeping less than this fraction of its usual data
+    coasts on its prediction.
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -74,6 +81,12 @@ class TrackerOptions:
     robust_scale: float = 1.0
     shape_frames: int = 0
     bending_stiffness: float = 0.002
+    gate_prob: float | None = 0.999
+    pose_noise: float = 0.05
+    motion_noise: float = 0.15
+    coast_fraction: float = 0.35
+    gate_width: float = 0.1
+    max_coast: int = 4
     velocity_damping: float = 0.7
 
 
@@ -89,6 +102,10 @@ class Part:
     rms_history: list = field(default_factory=list)
     theta_history: list = field(default_factory=list)
     report: CriteriaReport | None = None
+    pose_filter: GaussianState | None = None  # over [x, y, angle, vx, vy, vangle]
+    support: list = field(default_factory=list)  # data weight each frame
+    coasting: bool = False
+    coast_frames: int = 0
 
     @property
     def age(self) -> int:
@@ -169,6 +186,12 @@ def _extrapolate(cur: PartParams, prev: PartParams | None, damping: float) -> Pa
     return cur._replace(pose=Pose(cur.pose.translation + damping * dc, cur.pose.rotation + damping * da))
 
 
+def _pose_residual(z: Tensor, hx: Tensor) -> Tensor:
+    """Pose innovation with the angle wrapped to ``[-pi, pi)``."""
+    r = z - hx
+    return torch.cat([r[..., :2], wrap_angle(r[..., 2:])], -1)
+
+
 def _frame_of(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
     """World frame ``(R (B, 2, 2), c (B, 2))`` of a part, or of one of its end zones.
 
@@ -243,7 +266,8 @@ class ArticulatedTracker:
 
         return energy
 
-    def _fit(self, points: Tensor, init: PartParams, ids: list[int]) -> tuple[PartModel, Tensor, Tensor]:
+    def _fit(self, points: Tensor, init: PartParams, ids: list[int],
+             accept: Tensor | None = None) -> tuple[PartModel, Tensor, Tensor]:
         o = self.options
         K = init.pose.translation.shape[0]
         N = points.shape[0]
@@ -257,10 +281,18 @@ class ArticulatedTracker:
         rigid = torch.tensor([self.part(pid).age >= o.shape_frames and self.part(pid).parent is not None
                               for pid in ids], device=points.device)
         fixed = {n: rigid for n in ("a1", "a2", "eps", "taper")} if bool(rigid.any()) else None
-        for _ in range(o.rounds if K > 1 else 1):
-            if K > 1:
-                with torch.no_grad():
+        for r in range(o.rounds if K > 1 else 1):
+            with torch.no_grad():
+                if K > 1:
                     weights = self._assign(points, model, ids, u_s)
+                if accept is not None:
+                    weights = weights * accept.to(weights.dtype)
+                if r == 0:
+                    coast = self._coasting(ids, weights)
+                    if bool(coast.any()):
+                        held = {n: coast | (fixed[n] if fixed and n in fixed else torch.zeros_like(coast))
+                                for n in ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")}
+                        fixed = held
             extra = self._prior_energy(ids, weights.sum(-1))
             fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
         with torch.no_grad():
@@ -268,8 +300,26 @@ class ArticulatedTracker:
             corr = closest_points(data, samples)
             if K > 1:
                 weights = self._assign(points, model, ids, u_s)
+            if accept is not None:
+                weights = weights * accept.to(weights.dtype)
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
         return model, weights, rms
+
+    def _coasting(self, ids: list[int], weights: Tensor) -> Tensor:
+        """``(K,)`` bool: parts whose data support fell below ``coast_fraction`` of their
+        usual support (contour hidden by an occluder): they keep their prediction."""
+        o = self.options
+        out = torch.zeros(len(ids), dtype=torch.bool, device=weights.device)
+        for i, pid in enumerate(ids):
+            part = self.part(pid)
+            sup = float(weights[i].sum())
+            usual = float(torch.tensor(part.support[-10:]).median()) if len(part.support) >= 3 else None
+            part.coasting = usual is not None and sup < o.coast_fraction * usual
+            part.coast_frames = part.coast_frames + 1 if part.coasting else 0
+            out[i] = part.coasting
+            if not part.coasting:
+                part.support.append(sup)
+        return out
 
     def _assign(self, points: Tensor, model: PartModel, ids: list[int], u_s: Tensor) -> Tensor:
         """Force weights ``(K, N)``: each datum belongs to the part whose axis it is
@@ -330,10 +380,12 @@ class ArticulatedTracker:
             p0 = init_from_moments(points.unsqueeze(0))
             self.parts.append(Part(self._next_part, None, t, p0))
             self._next_part += 1
-        init = cat_params([_extrapolate(p.params, p.prev, self.options.velocity_damping) for p in self.parts])
+        init, cov = self._predict()
         ids = [p.id for p in self.parts]
-        model, weights, rms = self._fit(points, init, ids)
+        accept = self._gate(points, init, cov)
+        model, weights, rms = self._fit(points, init, ids, accept=accept)
         self._store(model, rms)
+        self._filter(init)
         split = self._monitor(points, model, weights, t)
         if split is not None:
             init = cat_params([p.params for p in self.parts])
@@ -344,6 +396,84 @@ class ArticulatedTracker:
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
+
+    # ------------------------------------------------------------------ prediction, gating
+    def _pose_noise(self, p: PartParams) -> tuple[Tensor, Tensor]:
+        """Measurement variances ``(3,)`` and process spectral densities ``(3,)`` of a part's pose."""
+        o = self.options
+        hw = p.shape.a0[0] * p.shape.a1[0]
+        hl = p.half_length()[0]
+        meas = torch.stack([(o.pose_noise * hw) ** 2, (o.pose_noise * hw) ** 2, (o.pose_noise * hw / hl) ** 2])
+        proc = torch.stack([(o.motion_noise * hw) ** 2, (o.motion_noise * hw) ** 2, (o.motion_noise * hw / hl) ** 2])
+        return meas, proc
+
+    def _predict(self) -> tuple[PartParams, list]:
+        """Each part's predicted parameters (its pose through its Kalman filter, constant
+        velocity) and the predicted pose covariance ``(3, 3)`` (None for a new part)."""
+        preds, covs = [], []
+        for part in self.parts:
+            if part.pose_filter is None:
+                preds.append(_extrapolate(part.params, part.prev, self.options.velocity_damping))
+                covs.append(None)
+                continue
+            _, proc = self._pose_noise(part.params)
+            F, Q = constant_velocity(3, 1.0, q=proc)
+            st = ekf_predict(part.pose_filter, None, Q, F=F)
+            part.pose_filter = st
+            x = st.x
+            pose = Pose(x[:2].reshape(1, 2), x[2].reshape(1))
+            preds.append(part.params._replace(pose=pose))
+            covs.append(st.P[:3, :3])
+        return cat_params(preds), covs
+
+    def _gate(self, points: Tensor, init: PartParams, covs: list) -> Tensor | None:
+        """``(K, N)`` bool: data inside each part's chi-square gate around its predicted
+        contour (the search region). None when gating is off or nothing is predicted."""
+        o = self.options
+        if o.gate_prob is None or all(c is None for c in covs):
+            return None
+        K = len(covs)
+        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
+        with torch.no_grad():
+            samples = part_points(init, u_s)
+            corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples)
+        thr = float(chi2_quantile(o.gate_prob, 1, dtype=points.dtype))
+        accept = torch.ones(K, points.shape[0], dtype=torch.bool, device=points.device)
+        for k, P in enumerate(covs):
+            if P is None:
+                continue
+            p = init.select(slice(k, k + 1))
+            meas, _ = self._pose_noise(p)
+            lever2 = (points - p.pose.translation).square().sum(-1)
+            # normal-distance variance: shape change (a fraction of the width) + position
+            # + lever arm x angle
+            hw = p.shape.a0[0] * p.shape.a1[0]
+            var = (o.gate_width * hw) ** 2 + 0.5 * (P[0, 0] + P[1, 1]) + lever2 * P[2, 2]
+            accept[k] = corr.sq_dist[k] / var <= thr
+            if self.parts[k].coast_frames >= o.max_coast:
+                accept[k] = True  # coasted too long: search everywhere again
+        return accept
+
+    def _filter(self, predicted: PartParams) -> None:
+        """Update each part's pose filter with its fitted pose (a coasting part keeps the
+        prediction); new parts start a filter at their first fitted pose."""
+        for part in self.parts:
+            p = part.params
+            z = torch.cat([p.pose.translation[0], p.pose.rotation])
+            meas, _ = self._pose_noise(p)
+            if part.pose_filter is None:
+                x = torch.cat([z, torch.zeros_like(z)])
+                if part.prev is not None and part.prev.pose.translation.shape == p.pose.translation.shape:
+                    x[3:5] = p.pose.translation[0] - part.prev.pose.translation[0]
+                    x[5] = wrap_angle(p.pose.rotation - part.prev.pose.rotation)[0]
+                P = torch.diag(torch.cat([meas, 4.0 * meas]))
+                part.pose_filter = GaussianState(x, P)
+                continue
+            if part.coasting:
+                continue
+            res = ekf_update(part.pose_filter, z, None, torch.diag(meas), H=torch.eye(3, 6, dtype=z.dtype),
+                             residual=_pose_residual)
+            part.pose_filter = res.state
 
     def _store(self, model: PartModel, rms: Tensor, *, record: bool = True) -> None:
         fitted = model.params.detach()

@@ -1,0 +1,78 @@
+"""The paper's occluded-arm experiment, synthetic: an object of another colour and
+shape crosses in front of 2- and 3-link chains for 10-25 frames.
+
+Each sequence is run twice, without and with the occluder (same chain, same
+motion, same seed), and the metrics are written side by side:
+parts at the end, median joint error over all frames once established
+(occluded ones included), label accuracy on the *visible* object pixels over
+the last quarter and over the occluded frames, and the fraction of occluder
+pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from decomposition import _read_png_labels, joint_errors, label_accuracy  # noqa: E402
+
+from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
+from torch_artseg.io import open_frames  # noqa: E402
+from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
+
+
+def _run(seq, root: Path) -> dict:
+    write_synthetic_frames(seq, root / "frames")
+    res = run_sequence(open_frames(root / "frames"), root / "result")
+    out = root / "result"
+    summary = json.loads((out / "summary.json").read_text())
+    T = seq.frames.shape[0]
+    labels = _read_png_labels(out / "labels", T)
+    q = slice(T - T // 4, T)
+    occ_frames = np.nonzero(seq.occluder.reshape(T, -1).any(-1))[0]
+    acc_occ = label_accuracy(seq.labels[occ_frames], labels[occ_frames]) if len(occ_frames) else float("nan")
+    occ_px = seq.occluder & (seq.labels_full == 0) | (seq.occluder & (seq.labels == 0))
+    leak = float((labels[occ_px] != 0).mean()) if occ_px.any() else float("nan")
+    return dict(parts=len(summary["parts"]), joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
+                label_acc_last_quarter=round(label_accuracy(seq.labels[q], labels[q]), 4),
+                label_acc_occluded_frames=round(acc_occ, 4), occluder_labelled=round(leak, 4),
+                fps=round(res.frames_per_second, 2))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default="experiments/out/occlusion")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    cases = [("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), [0, 1]),
+             ("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), [10, 11])]
+    rows = []
+    for name, make, seeds in cases:
+        for s in (seeds[:1] if args.quick else seeds):
+            row = dict(sequence=f"{name}_s{s}")
+            for occ in (False, True):
+                seq = make(s, occ)
+                m = _run(seq, Path(args.out) / f"{name}_s{s}_{'occ' if occ else 'clear'}")
+                row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
+            rows.append(row)
+            print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    path = Path("experiments/out/occlusion.csv")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
