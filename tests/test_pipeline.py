@@ -8,6 +8,7 @@ behaviour on bad frames. Fast tracker options keep the runs short.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import sys
 
@@ -27,7 +28,7 @@ from torch_artseg.pipeline import (
 )
 from torch_artseg.segmentation.tracker import TrackerOptions
 
-FAST = TrackerOptions(iterations=2, n_samples=32, rounds=1)
+FAST = TrackerOptions(iterations=4, n_samples=48, rounds=1)
 T = 8
 PART_HEADER = ["frame", "part", "x", "y", "angle", "a0", "a1", "a2", "eps", "taper",
                "b0", "b1", "b2", "bend_angle", "rms"]
@@ -47,7 +48,12 @@ def read_label(path):
 
 @pytest.fixture(scope="module")
 def seq():
-    return robot_arm_2link(frames=T, seed=1)
+    # the first T frames of a 60-frame sequence: the motion per frame is that of a real
+    # sequence (an 8-frame sequence would bend its joint by ~25 degrees a frame)
+    full = robot_arm_2link(frames=60, seed=1)
+    cut = {f.name: getattr(full, f.name)[:T] for f in dataclasses.fields(full)
+           if isinstance(getattr(full, f.name), np.ndarray) and getattr(full, f.name).shape[:1] == (60,)}
+    return dataclasses.replace(full, **cut)
 
 
 @pytest.fixture(scope="module")

@@ -54,7 +54,7 @@ from .io.appearance import ColourModel
 from .io.results import SUMMARY_VERSION
 from .io.silhouette import largest_component as _largest_component
 from .models.part import PartModel, contour_u, part_points
-from .segmentation.labels import label_pixels
+from .segmentation.labels import capsules, label_pixels
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
 
 __all__ = [
@@ -88,6 +88,10 @@ OUTLINE_POINTS = 128
 #: ``SPACING_RANGE`` (about 300 points per contour, never denser than 1 px).
 SPACING_DIVISOR = 300.0
 SPACING_RANGE = (1.0, 3.0)
+#: A silhouette larger than the recent median by this fraction is taken to hold an
+#: occluder too; its pixels of another colour than the object's are then removed.
+AREA_JUMP = 0.08
+
 #: The tracker needs at least this many contour points.
 MIN_CONTOUR_POINTS = 16
 
@@ -364,7 +368,7 @@ def run_sequence(
     writer = ResultsWriter(out_dir, image_size=image_size, part_columns=PART_COLUMNS)
     seg = segmenter if segmenter is not None else Segmenter()
     tracker = ArticulatedTracker(options=options, dtype=dtype, device=device)
-    colours = ColourModel()
+    colours, areas, merged = ColourModel(), [], False
     start = time.perf_counter()
     state: FrameState | None = None
     n_done = 0
@@ -416,11 +420,17 @@ def run_sequence(
                 else:
                     s = seg.segment(frame, name=label)
                     mask, score = s.mask, s.score
-                    # an occluder in front of the object joins the silhouette: keep the
-                    # pixels of the object's colour (learnt from the labels so far)
-                    kept = colours.object_mask(frame, mask)
-                    if kept.sum() >= 0.2 * mask.sum():
-                        mask = _largest_component(kept)
+                    # an occluder in front of the object joins the silhouette and makes it
+                    # grow: then keep the pixels of the object's colour (learnt so far)
+                    area = float(mask.sum())
+                    usual = float(np.median(areas[-10:])) if len(areas) >= 3 else None
+                    merged = usual is not None and area > (1.0 + AREA_JUMP) * usual
+                    if merged:
+                        kept = colours.object_mask(frame, mask)
+                        if kept.sum() >= 0.2 * mask.sum():
+                            mask = _largest_component(kept)
+                    else:
+                        areas.append(area)
                 # 2. contour
                 if spacing is None:
                     pts = extract_contour(mask, score=score, spacing=1.0)
@@ -443,12 +453,12 @@ def run_sequence(
             try:
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)))
                 outlines = _outlines(state, outline_points)
-                labels = label_pixels(mask, tracker.axis_segments())
+                labels = label_pixels(mask, capsules(state.params, [p.id for p in state.parts], state.joints))
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
-            if masks is None:
+            if masks is None and not merged:
                 colours.update(frame, labels > 0)
             writer.write_frame(t, labels=labels, overlay=overlay)
             writer.add_part_rows(_part_rows(t, state))

@@ -68,7 +68,11 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             are exposed as ``(B,)`` tensors.
         project: optional callable applied in place to the proposed parameters
             before they are evaluated (constraints such as positive sizes), so
-            that accepted energies are those of feasible parameters.
+            that accepted energies are those of feasible parameters. Coordinates
+            that it holds at a bound are decoupled from the others in a matrix
+            damping (a projected Newton step; projecting the full coupled step
+            can stall away from the constrained minimum) and do not count in
+            the convergence test.
     """
 
     def __init__(self, params, *, dt: float = 1.0, damping: float | Tensor = 1.0, adaptive: bool = True,

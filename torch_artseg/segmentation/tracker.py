@@ -448,6 +448,8 @@ class ArticulatedTracker:
             # normal-distance variance: shape change (a fraction of the width) + position
             # + lever arm x angle
             hw = p.shape.a0[0] * p.shape.a1[0]
+            # allowance for the shape change the pose filter does not predict (a
+            # fraction of the width), plus the predicted pose's uncertainty
             var = (o.gate_width * hw) ** 2 + 0.5 * (P[0, 0] + P[1, 1]) + lever2 * P[2, 2]
             accept[k] = corr.sq_dist[k] / var <= thr
             if self.parts[k].coast_frames >= o.max_coast:
@@ -627,26 +629,12 @@ class ArticulatedTracker:
         return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
 
     def axis_segments(self) -> list:
-        """Each live part's capsule for labelling (:class:`~torch_artseg.segmentation.labels.AxisSegment`).
+        """Each live part's capsule for labelling (see :func:`~torch_artseg.segmentation.labels.capsules`);
+        joints not yet established cut the axes too."""
+        from .labels import capsules
 
-        The axis runs along the model's y between ``-(a2 - a1)`` and ``a2 - a1``; an end
-        that carries a joint stops at the joint point instead.
-        """
-        from .labels import AxisSegment
-
-        out = []
-        for part in self.parts:
-            p = part.params
-            R, c = _frame_of(p)
-            hw = float(p.shape.a0[0] * p.shape.a1[0])
-            reach = max(float(p.half_length()[0]) - hw, 0.0)
-            ends = {-1: c[0] - reach * R[0][:, 1], 1: c[0] + reach * R[0][:, 1]}
-            for j in self.joints:
-                if part.id in (j.a, j.b):
-                    side = j.side_a if part.id == j.a else j.side_b
-                    ends[side] = self.joint_position(j)
-            out.append(AxisSegment(part.id, ends[-1].detach().cpu().numpy(), ends[1].detach().cpu().numpy(), hw))
-        return out
+        params = cat_params([p.params for p in self.parts])
+        return capsules(params, [p.id for p in self.parts], [(j, self.joint_position(j)) for j in self.joints])
 
     def _update_joints(self, t: int) -> None:
         o = self.options
