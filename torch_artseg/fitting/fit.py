@@ -92,7 +92,7 @@ class FitOptions:
     robust: str | None = None
     robust_scale: float = 0.5
     stiffness: tuple[float, float] = (1e-2, 1e-3)
-    refresh: int = 5
+    refresh: int = 1
     fit_bending: bool = True
     fit_taper: bool = True
     fit_shape: bool = True
@@ -249,6 +249,24 @@ def _stack_params(ps: list[PartParams]) -> PartParams:
     )
 
 
+class _Subsample(NamedTuple):
+    index: Tensor  # (B, n) long
+    valid: Tensor  # (B, n) float, 0 for padding
+
+
+def _subsample(mask: Tensor, target: int) -> _Subsample:
+    """About ``target`` evenly spread valid data per item: every ``ceil(n_b / target)``-th
+    valid datum in order (independent of padding, so padded batches match single fits)."""
+    n_valid = mask.sum(-1, keepdim=True)
+    stride = torch.ceil(n_valid.to(torch.float64) / target).clamp_min(1).to(torch.long)
+    rank = torch.cumsum(mask.to(torch.long), -1) - 1
+    sel = mask & (rank % stride == 0)
+    n = int(sel.sum(-1).max())
+    order = torch.argsort((~sel).to(torch.int8), dim=-1, stable=True)[:, :n]
+    valid = torch.gather(sel, 1, order).to(torch.float64)
+    return _Subsample(order, valid)
+
+
 def _polyline_normals(samples: Tensor, index: Tensor) -> Tensor:
     """``(B, N, 2)`` unit normals of a closed polyline ``(B, M, 2)`` at the given vertices."""
     M = samples.shape[1]
@@ -389,13 +407,21 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
                     else:
                         u_corr = u_s[corr.index]
-                    J = _global_jacobian(model, u_corr, glob)  # (B, N, d, P)
+                    # the damping is a preconditioner: ~64 correspondences per item
+                    # (weights rescaled to the full sum) determine it well enough
+                    sub = _subsample(mask, 64)  # (B, n) indices of valid data
+                    ws = torch.gather(w, 1, sub.index) * sub.valid.to(w.dtype)
+                    ws = ws * (w.sum(-1, keepdim=True) / ws.sum(-1, keepdim=True).clamp_min(1e-12))
+                    uc = torch.gather(u_corr, 1, sub.index) if model.dim == 2 else \
+                        torch.gather(u_corr, 1, sub.index.unsqueeze(-1).expand(-1, -1, u_corr.shape[-1]))
+                    J = _global_jacobian(model, uc, glob)  # (B, n, d, P)
                     if closed:
                         # point-to-line Gauss-Newton: only the normal component of a
                         # model point's motion changes its distance to the datum
-                        J = (_polyline_normals(samples_now, corr.index).unsqueeze(-1) * J).sum(2, keepdim=True)
+                        nrm = _polyline_normals(samples_now, torch.gather(corr.index, 1, sub.index))
+                        J = (nrm.unsqueeze(-1) * J).sum(2, keepdim=True)
                     J = J.flatten(1, 2)
-                    wj = w.repeat_interleave(J.shape[1] // w.shape[1], dim=1).unsqueeze(-1)
+                    wj = ws.repeat_interleave(J.shape[1] // ws.shape[1], dim=1).unsqueeze(-1)
                     D = J.transpose(1, 2) @ (wj * J)
                     hl = model.params.half_length().detach()
                     floor = torch.cat([_damping_floor(n, n_data, hl).unsqueeze(-1).expand(B, getattr(model, n)[0].numel())
