@@ -112,6 +112,23 @@ def _nearest_segment(data: Tensor, samples: Tensor, max_elements: int) -> Tensor
     return out
 
 
+@torch.no_grad()
+def _window_segment(data: Tensor, samples: Tensor, index: Tensor, window: int) -> Tensor:
+    """``(B, N)`` nearest segment among the ``2 window`` around ``index`` (no autograd)."""
+    B, N, d = data.shape
+    M = samples.shape[1]
+    off = torch.arange(-window, window, device=data.device)
+    segs = torch.remainder(index.unsqueeze(-1) + off, M)  # (B, N, 2w)
+    flat = segs.reshape(B, -1, 1).expand(-1, -1, d)
+    a = torch.gather(samples, 1, flat).reshape(B, N, -1, d)
+    b = torch.gather(samples, 1, torch.remainder(flat + 1, M)).reshape(B, N, -1, d)
+    ab = b - a
+    p = data.unsqueeze(2)
+    s = (((p - a) * ab).sum(-1) / ab.square().sum(-1).clamp_min(torch.finfo(data.dtype).tiny)).clamp(0.0, 1.0)
+    dist = (p - a - s.unsqueeze(-1) * ab).square().sum(-1)
+    return torch.gather(segs, 2, dist.argmin(-1, keepdim=True)).squeeze(-1)
+
+
 def _project_segment(p: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     ab = b - a
     denom = (ab * ab).sum(-1).clamp_min(torch.finfo(p.dtype).tiny)
@@ -120,7 +137,8 @@ def _project_segment(p: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
-                   max_elements: int = 1 << 17, index: Tensor | None = None) -> Correspondence:
+                   max_elements: int = 1 << 17, index: Tensor | None = None,
+                   window: int | None = None) -> Correspondence:
     """Nearest point of each datum on each model.
 
     Args:
@@ -137,6 +155,9 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
             earlier call (fixed or warm-started correspondences): the search
             is skipped; for contours the point is the nearest one on the two
             segments adjacent to ``index``.
+        window: keyword-only; with ``index`` and ``closed``, search the ``2 window``
+            segments around ``index`` instead (a local search for correspondences
+            that move little between iterations: O(N window) instead of O(N M)).
 
     Returns:
         :class:`Correspondence`; ``point`` and ``sq_dist`` are differentiable
@@ -160,6 +181,15 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
         check_shape(index, (B, N), "index")
         if index.dtype != torch.long:
             raise TypeError(f"index: expected dtype torch.int64, got {index.dtype}")
+        if window is not None and closed:
+            if window < 1:
+                raise ValueError(f"window: expected >= 1, got {window}")
+            j = _window_segment(data, samples, index, min(int(window), M // 2 + 1))
+            point, s = _project_segment(data, take(j), take((j + 1) % M))
+            upper = s > 0.5
+            idx = torch.where(upper, (j + 1) % M, j)
+            t = idx.to(data.dtype) + torch.where(upper, s - 1.0, s)
+            return Correspondence(idx, t, point, (data - point).square().sum(-1))
         idx = torch.remainder(index, M)
         x = take(idx)
         if not closed:

@@ -83,7 +83,10 @@ class FitOptions:
     scale relative to the part's half-width (``robust_scale * a0 a1``);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
     (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
-    fit_bending / fit_taper / fit_shape: which global groups move.
+    fit_bending / fit_taper / fit_shape: which global groups move;
+    search_window: after the first full nearest-point search, correspondences are
+    searched among this many model segments on either side of the previous ones
+    (None: a full search every time).
     """
 
     n_samples: int = 192
@@ -93,6 +96,7 @@ class FitOptions:
     robust_scale: float = 0.5
     stiffness: tuple[float, float] = (1e-2, 1e-3)
     refresh: int = 1
+    search_window: int | None = None
     fit_bending: bool = True
     fit_taper: bool = True
     fit_shape: bool = True
@@ -348,11 +352,23 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if local and model.local is not None:
         stages.append(("local", names + ["local"]))
 
+    last: dict[str, Tensor | None] = {"index": None}
+
+    def search(samples: Tensor):
+        # a full search first, then a local one around the previous correspondences
+        win = o.search_window if (closed and last["index"] is not None) else None
+        with torch.no_grad():
+            c = closest_points(points, samples.detach(), closed=closed,
+                               index=last["index"] if win else None, window=win)
+        last["index"] = c.index
+        return c
+
     def energies(include_local: bool) -> tuple[Tensor, Tensor, Tensor]:
         samples = model(u_s)
         scale = o.robust_scale * (model.a0 * model.a1).detach()
+        idx = search(samples).index
         de = data_energy(points, samples, mask=mask, weights=w, robust=o.robust, robust_scale=scale,
-                         closed=closed)
+                         closed=closed, index=idx)
         if include_local and model.local is not None:
             ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
         else:
@@ -402,7 +418,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             if it % o.refresh == 0:
                 with torch.no_grad():
                     samples_now = model(u_s)
-                    corr = closest_points(points, samples_now, closed=closed)
+                    corr = search(samples_now)
                     if model.dim == 2:
                         u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
                     else:
