@@ -24,7 +24,8 @@ from torch import Tensor
 
 from .._checks import check_finite, check_floating, check_shape
 from ..geometry.rotations import matrix_to_quaternion
-from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_points
+from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
+                           part_points)
 from .correspondence import closest_points
 from .forces import data_energy
 from .optimizer import PhysicsOptimizer
@@ -233,24 +234,12 @@ def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str]) -> Tens
                 bucket.append(_replace(base, name, v.reshape(val.shape)))
             steps.append(h)
     P = len(steps)
-    stacked = _stack_params(plus + minus)  # (2 P B) items, parameter-major
+    stacked = cat_params(plus + minus)  # (2 P B) items, parameter-major
     u_rep = u_corr.repeat(2 * P, *([1] * (u_corr.dim() - 1)))
     x = part_points(stacked, u_rep, fem=model.fem).reshape(2, P, B, *u_corr.shape[1:2], -1)
     h = torch.stack(steps, 0).reshape(P, B, 1, 1)
     J = (x[0] - x[1]) / (2.0 * h)  # (P, B, N, d)
     return J.permute(1, 2, 3, 0)
-
-
-def _stack_params(ps: list[PartParams]) -> PartParams:
-    def cat(ts):
-        return None if ts[0] is None else torch.cat(ts, 0)
-
-    return PartParams(
-        Pose(*(cat([getattr(p.pose, n) for p in ps]) for n in Pose._fields)),
-        Shape(*(cat([getattr(p.shape, n) for p in ps]) for n in Shape._fields)),
-        GlobalDeformation(*(cat([getattr(p.deformation, n) for p in ps]) for n in GlobalDeformation._fields)),
-        cat([p.local for p in ps]),
-    )
 
 
 class _Subsample(NamedTuple):

@@ -43,6 +43,7 @@ __all__ = [
     "validate_params",
     "PartModel",
     "contour_u",
+    "cat_params",
 ]
 
 
@@ -106,6 +107,22 @@ class PartParams(NamedTuple):
     def select(self, index) -> "PartParams":
         """Index the batch dimension (int, slice, bool mask or long tensor)."""
         return _map(self, lambda t: t[index])
+
+
+def cat_params(ps: list[PartParams]) -> PartParams:
+    """Concatenate :class:`PartParams` along the batch (all with or all without ``local``)."""
+    if not ps:
+        raise ValueError("cat_params: expected at least one PartParams, got none")
+
+    def cat(ts):
+        return None if ts[0] is None else torch.cat(ts, 0)
+
+    return PartParams(
+        Pose(*(cat([getattr(p.pose, n) for p in ps]) for n in Pose._fields)),
+        Shape(*(cat([getattr(p.shape, n) for p in ps]) for n in Shape._fields)),
+        GlobalDeformation(*(cat([getattr(p.deformation, n) for p in ps]) for n in GlobalDeformation._fields)),
+        cat([p.local for p in ps]),
+    )
 
 
 def _map(p: PartParams, fn) -> PartParams:

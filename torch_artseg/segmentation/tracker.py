@@ -35,13 +35,14 @@ from ..fitting.fit import FitOptions, fit_model, init_from_moments
 from ..fitting.fuzzy import fuzzy_weights
 from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
 from ..geometry.rotations import angle_to_matrix, matrix_to_angle, wrap_angle
-from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, contour_u, part_points
+from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
+                           part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
 from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
 from .joints import solve_joint
 
-__all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker", "cat_params"]
+__all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
 
 @dataclass(frozen=True)
@@ -162,19 +163,6 @@ class FrameState(NamedTuple):
     weights: Tensor
     rms: Tensor
     split: SplitEvent | None
-
-
-def cat_params(ps: list[PartParams]) -> PartParams:
-    """Concatenate single- or multi-item :class:`PartParams` along the batch."""
-    def cat(ts):
-        return None if ts[0] is None else torch.cat(ts, 0)
-
-    return PartParams(
-        Pose(cat([p.pose.translation for p in ps]), cat([p.pose.rotation for p in ps])),
-        Shape(*(cat([getattr(p.shape, n) for p in ps]) for n in Shape._fields)),
-        GlobalDeformation(*(cat([getattr(p.deformation, n) for p in ps]) for n in GlobalDeformation._fields)),
-        None,
-    )
 
 
 def _extrapolate(cur: PartParams, prev: PartParams | None, damping: float) -> PartParams:
