@@ -453,7 +453,8 @@ def run_sequence(
             try:
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)))
                 outlines = _outlines(state, outline_points)
-                labels = label_pixels(mask, capsules(state.params, [p.id for p in state.parts], state.joints))
+                labels = label_pixels(mask, capsules(state.params, [p.id for p in state.parts], state.joints),
+                                      fill=masks is None and not merged)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:

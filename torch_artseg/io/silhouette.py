@@ -161,7 +161,11 @@ class Segmenter:
         min_area: float = 0.0005,
         max_area: float = 0.9,
         fill_holes: bool = True,
+        contrast_fraction: float = 0.5,
     ) -> None:
+        if not 0.0 < contrast_fraction < 1.0:
+            raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
+        self.contrast_fraction = contrast_fraction
         if not isinstance(degree, int) or not 0 <= degree <= 6:
             raise ValueError(f"degree: expected an int in [0, 6], got {degree!r}")
         if not 0.0 < border < 0.5:
@@ -294,7 +298,8 @@ class Segmenter:
         return z, shadow
 
     def _threshold(self, z: np.ndarray) -> float:
-        """Midpoint between background and typical object contrast (noise units)."""
+        """``contrast_fraction`` of the way from background to the typical object contrast
+        (noise units; 0.5 = the midpoint)."""
         t_min = self.min_noise_threshold
         if z.size == 0 or float(z.max()) <= t_min:
             return float("inf")
@@ -303,7 +308,7 @@ class Segmenter:
             above = z[z > t]
             if above.size == 0:
                 break
-            t_new = max(0.5 * float(np.median(above)), t_min)
+            t_new = max(self.contrast_fraction * float(np.median(above)), t_min)
             if abs(t_new - t) <= 1e-3 * t:
                 t = t_new
                 break

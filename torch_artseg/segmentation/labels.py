@@ -1,10 +1,11 @@
 """Per-pixel part labels from the fitted parts' axes.
 
-Each part is a capsule around its axis segment: from its free end(s) to the
-joint(s) it shares with its neighbours (the overlap past a joint that the
-models keep for fitting is cut at the joint). An object pixel belongs to the
-part of smallest capsule signed distance ``|p - axis| - half_width``, so the
-boundary between two parts is the bisector at their joint.
+Each part is a (bent) capsule around its centreline: the model's y axis through
+its global deformations, from its free end(s) to the joint(s) it shares with
+its neighbours (the overlap past a joint that the models keep for fitting is
+cut at the joint). An object pixel belongs to the part of smallest signed
+distance ``|p - axis| - half_width`` (in half-widths), so the boundary between
+two parts is the bisector at their joint.
 """
 
 from __future__ import annotations
@@ -17,15 +18,23 @@ __all__ = ["AxisSegment", "label_pixels", "capsules"]
 
 
 class AxisSegment(NamedTuple):
-    """A part's capsule: ``start (2,)``, ``end (2,)`` (x, y) pixels and ``half_width`` pixels."""
+    """A part's capsule: centreline from ``start (2,)`` to ``end (2,)`` through the optional
+    interior vertices ``inner (K, 2)`` (x, y pixels), and ``half_width`` pixels."""
 
     part: int
     start: np.ndarray
     end: np.ndarray
     half_width: float
+    inner: np.ndarray | None = None
+
+    def vertices(self) -> np.ndarray:
+        """``(K + 2, 2)`` the centreline polyline."""
+        mid = np.zeros((0, 2)) if self.inner is None else np.asarray(self.inner, float).reshape(-1, 2)
+        return np.concatenate([np.asarray(self.start, float)[None], mid, np.asarray(self.end, float)[None]])
 
 
-def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: float = 1.0) -> np.ndarray:
+def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: float = 1.0,
+                 fill: bool = False) -> np.ndarray:
     """Label the pixels of ``mask (H, W) bool`` with the id of the nearest capsule.
 
     Args:
@@ -33,6 +42,9 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
         segments: the parts' capsules.
         margin: mask pixels farther than ``margin`` half-widths outside every capsule
             belong to no part (an occluder, a shadow) and get 0 (default 1.0).
+        fill: also label the pixels inside a capsule that the mask misses (a
+            low-contrast edge the silhouette lost); leave False where the mask was
+            cut by an occluder, whose pixels must stay 0 (default False).
 
     Returns:
         ``uint8 (H, W)``: 0 outside the mask or the capsules, else a part id (1..255).
@@ -46,25 +58,44 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     for s in segments:
         if not 1 <= int(s.part) <= 255:
             raise ValueError(f"part id: expected 1..255, got {s.part}")
-    ys, xs = np.nonzero(m)
+    if fill:
+        h, w = m.shape
+        lo = np.full(2, np.inf)
+        hi = np.full(2, -np.inf)
+        for s in segments:
+            v = s.vertices()
+            lo = np.minimum(lo, v.min(0) - s.half_width - 1)
+            hi = np.maximum(hi, v.max(0) + s.half_width + 1)
+        x0, y0 = np.clip(np.floor(lo), 0, [w - 1, h - 1]).astype(int)
+        x1, y1 = np.clip(np.ceil(hi), 0, [w - 1, h - 1]).astype(int)
+        box = np.zeros_like(m)
+        box[y0:y1 + 1, x0:x1 + 1] = True
+        ys, xs = np.nonzero(m | box)
+    else:
+        ys, xs = np.nonzero(m)
+    inside_mask = m[ys, xs]
     p = np.stack([xs, ys], -1).astype(np.float64)
     best = np.full(len(p), np.inf)
     lab = np.zeros(len(p), dtype=np.uint8)
     for s in segments:
-        a, b = np.asarray(s.start, float), np.asarray(s.end, float)
-        ab = b - a
-        t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-        d = np.linalg.norm(p - (a + t[:, None] * ab), axis=-1) - float(s.half_width)
-        d = d / max(float(s.half_width), 1e-12)  # in half-widths, comparable across parts
+        v = s.vertices()
+        dist = np.full(len(p), np.inf)
+        for a, b in zip(v[:-1], v[1:]):
+            ab = b - a
+            t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+            dist = np.minimum(dist, np.linalg.norm(p - (a + t[:, None] * ab), axis=-1))
+        d = (dist - float(s.half_width)) / max(float(s.half_width), 1e-12)  # in half-widths
         better = d < best
         best[better] = d[better]
         lab[better] = int(s.part)
     lab[best > margin] = 0
+    if fill:
+        lab[~inside_mask & (best > 0.0)] = 0  # outside the mask: only the capsules' interior
     out[ys, xs] = lab
     return out
 
 
-def capsules(params, part_ids: Sequence[int], joints: Sequence = ()) -> list[AxisSegment]:
+def capsules(params, part_ids: Sequence[int], joints: Sequence = (), *, n_axis: int = 9) -> list[AxisSegment]:
     """The parts' capsules: axis along each model's y between ``-(a2 - a1)`` and
     ``a2 - a1`` (half-width ``a0 a1``), an end that carries a joint cut at the joint.
 
@@ -75,20 +106,32 @@ def capsules(params, part_ids: Sequence[int], joints: Sequence = ()) -> list[Axi
         joints: ``(joint, x)`` pairs, ``joint`` with ``a``, ``b``, ``side_a``, ``side_b``
             (which end of each part holds it: -1 / +1) and ``x`` its world position ``(2,)``
             (e.g. ``FrameState.joints``).
+        n_axis: vertices of each centreline polyline (through the bending; default 9).
     """
-    R = params.rotation_matrix().detach().cpu().numpy()
-    c = params.pose.translation.detach().cpu().numpy()
-    hw = (params.shape.a0 * params.shape.a1).detach().cpu().numpy()
-    hl = params.half_length().detach().cpu().numpy()
+    import torch
+
+    from ..geometry.deformations import piecewise_bend
+
+    with torch.no_grad():
+        hw_t = params.shape.a0 * params.shape.a1
+        reach = (params.half_length() - hw_t).clamp_min(0.0)
+        s = torch.linspace(-1.0, 1.0, n_axis, dtype=reach.dtype, device=reach.device)
+        y = reach.unsqueeze(-1) * s  # (B, n) along the undeformed axis
+        axis = torch.stack([torch.zeros_like(y), y], -1)
+        g = params.deformation
+        bent = piecewise_bend(axis, g.b0, g.b1, g.b2)
+        R = params.rotation_matrix()
+        world = params.pose.translation.unsqueeze(1) + (bent.unsqueeze(-2) * R.unsqueeze(1)).sum(-1)
+    world = world.detach().cpu().numpy()
+    hw = hw_t.detach().cpu().numpy()
     out = []
     for k, pid in enumerate(part_ids):
-        reach = max(float(hl[k] - hw[k]), 0.0)
-        ends = {-1: c[k] - reach * R[k][:, 1], 1: c[k] + reach * R[k][:, 1]}
+        ends = {-1: world[k, 0], 1: world[k, -1]}
         for j, x in joints:
             x = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, float)[:2]
             if pid == j.a:
                 ends[j.side_a] = x
             elif pid == j.b:
                 ends[j.side_b] = x
-        out.append(AxisSegment(int(pid), ends[-1], ends[1], float(hw[k])))
+        out.append(AxisSegment(int(pid), ends[-1], ends[1], float(hw[k]), world[k, 1:-1]))
     return out
