@@ -84,10 +84,7 @@ class FitOptions:
     scale relative to the part's half-width (``robust_scale * a0 a1``);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
     (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
-    fit_bending / fit_taper / fit_shape: which global groups move;
-    search_window: after the first full nearest-point search, correspondences are
-    searched among this many model segments on either side of the previous ones
-    (None: a full search every time).
+    fit_bending / fit_taper / fit_shape: which global groups move.
     """
 
     n_samples: int = 192
@@ -97,7 +94,6 @@ class FitOptions:
     robust_scale: float = 0.5
     stiffness: tuple[float, float] = (1e-2, 1e-3)
     refresh: int = 1
-    search_window: int | None = None
     fit_bending: bool = True
     fit_taper: bool = True
     fit_shape: bool = True
@@ -341,16 +337,9 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if local and model.local is not None:
         stages.append(("local", names + ["local"]))
 
-    last: dict[str, Tensor | None] = {"index": None}
-
     def search(samples: Tensor):
-        # a full search first, then a local one around the previous correspondences
-        win = o.search_window if (closed and last["index"] is not None) else None
         with torch.no_grad():
-            c = closest_points(points, samples.detach(), closed=closed,
-                               index=last["index"] if win else None, window=win)
-        last["index"] = c.index
-        return c
+            return closest_points(points, samples.detach(), closed=closed)
 
     def energies(include_local: bool) -> tuple[Tensor, Tensor, Tensor]:
         samples = model(u_s)
