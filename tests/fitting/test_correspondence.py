@@ -191,3 +191,18 @@ def test_empty_data():
     _, verts = _problem(B=2, N=1, M=6)
     c = closest_points(torch.zeros(2, 0, 2, dtype=torch.float64), verts)
     assert c.point.shape == (2, 0, 2) and c.index.shape == (2, 0)
+
+
+def test_window_search_matches_full_search_for_small_moves():
+    g = torch.Generator().manual_seed(3)
+    u = torch.arange(64, dtype=torch.float64) * (2 * torch.pi / 64)
+    samples = torch.stack([30 * torch.cos(u), 12 * torch.sin(u)], -1).unsqueeze(0)
+    data = samples[:, ::2] * 1.05 + 0.3 * torch.randn(1, 32, 2, generator=g, dtype=torch.float64)
+    full = closest_points(data, samples)
+    moved = samples.roll(1, dims=1)  # the model's samples shift by one index
+    ref = closest_points(data, moved)
+    win = closest_points(data, moved, index=full.index, window=4)
+    torch.testing.assert_close(win.sq_dist, ref.sq_dist)
+    torch.testing.assert_close(win.point, ref.point)
+    with pytest.raises(ValueError):
+        closest_points(data, moved, index=full.index, window=0)
