@@ -70,8 +70,8 @@ class TrackerOptions:
     min_age: int = 3
     baseline_frames: int = 3
     max_parts: int = 6
-    rounds: int = 2
-    iterations: int = 6
+    rounds: int = 1
+    iterations: int = 5
     n_samples: int = 96
     fuzzifier: float = 2.0
     overlap: float = 0.5
