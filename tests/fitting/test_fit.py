@@ -289,3 +289,24 @@ def test_input_errors():
         fit_part(data.long())
     with pytest.raises(TypeError):
         fit_part(data, not_an_option=1)
+
+
+def test_fit_part_3d_superquadric_points():
+    """A noisy (1% of size) superquadric point set: centre within 2% of the half-length,
+    semi-axes within 5%, rms at the noise level. Data with autograd history are constants."""
+    dt = torch.float64
+    g = torch.Generator().manual_seed(21)
+    q = torch.tensor([[0.9, 0.1, 0.3, -0.2]], dtype=dt)
+    q = q / q.norm()
+    one = torch.ones(1, dtype=dt)
+    truth = PartParams(Pose(torch.tensor([[5.0, -3.0, 2.0]], dtype=dt), q),
+                       Shape(one, 8 * one, 30 * one, 5 * one, torch.tensor([[0.8, 0.8]], dtype=dt)),
+                       GlobalDeformation(0 * one, 0 * one, -10 * one, 10 * one), None)
+    model = PartModel.from_params(truth)
+    pts = model.sample((16, 32), with_normals=False).points  # carries a graph: must not matter
+    pts = pts + 0.3 * torch.randn(pts.shape, generator=g, dtype=dt)
+    res = fit_part(pts, max_iter=40)
+    assert float((res.params.pose.translation - truth.pose.translation).norm()) < 0.02 * 30
+    for name, want in (("a1", 8.0), ("a2", 30.0), ("a3", 5.0)):
+        assert abs(float(getattr(res.params.shape, name)) - want) < 0.05 * want, name
+    assert float(res.rms) < 0.6

@@ -306,7 +306,10 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         :class:`FitResult`.
     """
     mask = _valid_points(points, mask)
-    points = points.masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
+    # the data are constants of the fit (they may come out of a graph: cut it)
+    points = points.detach().masked_fill(~mask.unsqueeze(-1), 0.0)  # padding may hold anything
+    if weights is not None:
+        weights = weights.detach()
     if points.shape[-1] != model.dim:
         raise ValueError(f"points: expected dimension {model.dim} for this model, got {points.shape[-1]}")
     if points.shape[0] != model.batch_size:
