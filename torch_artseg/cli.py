@@ -119,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--sequence", choices=SEQUENCES, default="finger",
                       help="arm: 2-link robot arm; finger: 3-link finger (default); "
                            "rod: an elastic rod that bends without joints")
-    demo.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    demo.add_argument("--seed", type=int, default=3, metavar="S", help="random seed of the synthetic sequence (default 3)")
     demo.add_argument("--frames", type=_frames_count, default=60, metavar="T",
                       help="number of frames (default 60)")
     return parser
