@@ -134,15 +134,19 @@ def main(argv=None) -> int:
                    fps=round(res.frames_per_second, 2))
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    root.mkdir(parents=True, exist_ok=True)
     path = Path("experiments/out/decomposition.csv") if args.out == ap.get_default("out") else root / "decomposition.csv"
+    write_rows(rows, path)
+    return 0
+
+
+def write_rows(rows: list[dict], path: Path) -> None:
+    """Write result rows (dicts with the same keys) to a CSV file and say where."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     print(f"wrote {path}")
-    return 0
 
 
 if __name__ == "__main__":

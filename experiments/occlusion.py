@@ -12,7 +12,6 @@ pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -21,7 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import _read_png_labels, joint_errors, label_accuracy  # noqa: E402
+from decomposition import _read_png_labels, joint_errors, label_accuracy, write_rows  # noqa: E402
 
 from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
@@ -64,13 +63,7 @@ def main(argv=None) -> int:
                 row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
             rows.append(row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    path = Path("experiments/out/occlusion.csv")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {path}")
+    write_rows(rows, Path("experiments/out/occlusion.csv"))
     return 0
 
 
