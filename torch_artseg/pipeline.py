@@ -46,7 +46,6 @@ from .io import (
     atomic_write_bytes,
     draw_overlay,
     extract_contour,
-    labels_from_parts,
     resample_contour,
     write_png,
 )

@@ -142,7 +142,6 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
     d = points.shape[-1]
     major = evecs[..., -1]
     proj = X @ evecs  # (B, N, d)
-    big = torch.finfo(points.dtype).max
     ext = []
     for k in range(d):
         a = proj[..., k].abs().masked_fill(~mask, float("nan"))
@@ -162,7 +161,6 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
         R = torch.stack([ex, ey, ez], -1)
         rot, a1, a3 = matrix_to_quaternion(R), ext[..., 1], ext[..., 0]
         eps = torch.stack([0.6 * one, 0.6 * one], -1)
-    del big
     b0 = zero.clone()
     if d == 2:
         # curvature from a parabola x = c0 + c1 y + c2 y^2 through the data in
@@ -199,9 +197,6 @@ def _replace(p: PartParams, name: str, value: Tensor) -> PartParams:
     else:
         return p._replace(local=value)
     return PartParams(pose, shape, g, p.local)
-
-
-_ALIASES = {"translation": "translation", "rotation": "rotation"}
 
 
 def _fd_step(name: str, half_length: Tensor) -> Tensor:
@@ -486,6 +481,4 @@ def fit_part(points: Tensor, *, mask: Tensor | None = None, weights: Tensor | No
     mask = _valid_points(points, mask)
     p0 = init if init is not None else init_from_moments(points, mask=mask)
     model = PartModel.from_params(p0, n_nodes=n_nodes if local else None)
-    if not local:
-        pass
     return fit_model(model, points, mask=mask, weights=weights, local=local, options=opts, log=log)

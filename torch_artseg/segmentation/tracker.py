@@ -2,19 +2,24 @@
 
 ``fit -> monitor -> split -> fit two -> joint``, one frame at a time:
 
-1. every live part is warm-started from its motion prediction and all parts
-   are fitted together to the frame's contour, each datum pulling every part
-   with the fuzzy weights of :func:`~torch_artseg.fitting.fuzzy.fuzzy_weights`
-   (orphan data near a joint are shared), established joints held by
-   point-to-point constraints;
-2. each part is monitored with the three split criteria
+1. every live part is predicted by its pose Kalman filter (constant velocity);
+   data outside every part's chi-square gate around its predicted contour exert
+   no force (an occluder's edges) and a part whose data vanish coasts on its
+   prediction;
+2. all parts are fitted together to the frame's contour: each datum belongs to
+   the part whose axis it is nearest (the seed's fixed / relocation zone data),
+   except the *orphan* data around a joint, shared by the joint's two parts with
+   the fuzzy weights of :func:`~torch_artseg.fitting.fuzzy.fuzzy_weights`;
+   established joints are held by point-to-point constraints, bending costs a
+   small stiffness energy;
+3. each part is monitored with the three split criteria
    (:mod:`~torch_artseg.segmentation.criteria`);
-3. a part that meets all three is replaced by two parts initialised from its
-   fixed and relocation zones (the bent centreline on either side of the kink);
-4. the joint between the two new parts is located from their motions over the
-   following frames (seed eq. 8, :func:`~torch_artseg.segmentation.joints.solve_joint`),
-   declared *established* once the relative rotation determines it, then
-   refined frame by frame by a Kalman filter.
+4. a part that meets all three is replaced by two parts on either side of the
+   kink, initialised from its bent centreline (its fixed and relocation zones);
+5. the joint between the two new parts is located from their motions over the
+   following frames (seed eq. 8, :func:`~torch_artseg.segmentation.joints.solve_joint`)
+   in the rigid frames of the parts' end zones, declared *established* once the
+   relative rotation determines it, then refined frame by frame by a Kalman filter.
 
 The tracker works on contour points; reading frames and writing results is
 done by :mod:`torch_artseg.pipeline`.
@@ -34,7 +39,7 @@ from ..fitting.correspondence import closest_points
 from ..fitting.fit import FitOptions, fit_model, init_from_moments
 from ..fitting.fuzzy import fuzzy_weights
 from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
-from ..geometry.rotations import angle_to_matrix, matrix_to_angle, wrap_angle
+from ..geometry.rotations import matrix_to_angle, wrap_angle
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
@@ -482,7 +487,6 @@ class ArticulatedTracker:
         o = self.options
         if len(self.parts) + 1 > o.max_parts:
             return None
-        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
         with torch.no_grad():
             sm = model.sample(o.n_samples, with_normals=False)
             corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points)
@@ -509,7 +513,6 @@ class ArticulatedTracker:
                 continue
             if rep.split and (best is None or rep.turning > best[1].turning):
                 best = (i, rep)
-        del u_s
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
