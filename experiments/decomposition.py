@@ -70,7 +70,7 @@ def joint_errors(seq, out: Path) -> list[float]:
     by_joint: dict[int, list[tuple[int, float, float]]] = {}
     for r in rows:
         by_joint.setdefault(int(r["joint"]), []).append((int(r["frame"]), float(r["x"]), float(r["y"])))
-    meds, used = [], set()
+    meds, used_found, used_true = [], set(), set()
     cands = []
     for jid, pts in by_joint.items():
         f = np.array([p[0] for p in pts])
@@ -79,10 +79,10 @@ def joint_errors(seq, out: Path) -> list[float]:
             d = np.linalg.norm(xy - seq.joints[f, k], axis=-1)
             cands.append((float(d.mean()), jid, k, float(np.median(d))))
     for mean, jid, k, med in sorted(cands):
-        if jid in used or k in used:
+        if jid in used_found or k in used_true:
             continue
-        used.add(jid)
-        used.add(k)
+        used_found.add(jid)
+        used_true.add(k)
         meds.append(med)
     return meds
 

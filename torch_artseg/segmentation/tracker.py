@@ -566,6 +566,8 @@ class ArticulatedTracker:
                 if getattr(j, side) != part.id:
                     continue
                 xw = held[(j.id, side)]
+                old_side = j.side_a if side == "a" else j.side_b
+                Rp, cpz = _frame_of(p, old_side)  # the parent's zone frame that carried it
                 y_in_parent = float((R[0].T @ (xw - c[0]))[1])
                 child, cp = (pa, children[0]) if y_in_parent < kink_y else (pb, children[1])
                 Rc, cc = _frame_of(cp)
@@ -580,7 +582,16 @@ class ArticulatedTracker:
                     j.p_b, j.side_b = local, new_side
                 j.state = None if j.state is None else GaussianState(
                     torch.cat([j.p_a, j.p_b]), j.state.P)
-                j.frames = []
+                # the child's zone moved rigidly with the parent's zone: re-express the
+                # joint's motion history in the child's frame, so it is kept
+                R_rel = Rp[0].T @ Rz[0]
+                t_rel = Rp[0].T @ (cz[0] - cpz[0])
+                k = 0 if side == "a" else 2
+                for n, f in enumerate(j.frames):
+                    f = list(f)
+                    f[k + 1] = f[k + 1] + f[k] @ t_rel
+                    f[k] = f[k] @ R_rel
+                    j.frames[n] = tuple(f)
         Ra, ca = _frame_of(children[0], 1)
         Rb, cb = _frame_of(children[1], -1)
         self.joints.append(Joint(self._next_joint, ida, idb, t, Ra[0].T @ (knot - ca[0]), Rb[0].T @ (knot - cb[0])))
