@@ -450,7 +450,8 @@ def run_sequence(
             # 3. tracker, 4. outputs. The inputs are valid here: a ValueError or TypeError
             # is an internal failure, not the user's, and is reported as such.
             try:
-                state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)))
+                state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)),
+                                     allow_split=not merged)
                 outlines = _outlines(state, outline_points)
                 labels = label_pixels(mask, capsules(state.params, [p.id for p in state.parts], state.joints),
                                       fill=masks is None and not merged)

@@ -56,3 +56,13 @@ def test_tracker_rejects_bad_points():
         tr.step(torch.full((40, 2), float("nan"), dtype=torch.float64))
     with pytest.raises(TypeError):
         tr.step(torch.zeros(40, 2, dtype=torch.long))
+
+
+def test_no_split_while_the_caller_reports_an_occluded_contour():
+    seq = robot_arm_2link(seed=0, frames=45)
+    seg, tr = Segmenter(), ArticulatedTracker()
+    for t in range(35):
+        s = seg.segment(seq.frames[t])
+        pts = extract_contour(s.mask, score=s.score, spacing=1.5)
+        tr.step(torch.from_numpy(pts), allow_split=False)
+    assert len(tr.parts) == 1 and not tr.splits

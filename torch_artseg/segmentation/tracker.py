@@ -352,11 +352,13 @@ class ArticulatedTracker:
         return weights
 
     # ------------------------------------------------------------------ public
-    def step(self, points: Tensor) -> FrameState:
+    def step(self, points: Tensor, *, allow_split: bool = True) -> FrameState:
         """Process the next frame's contour.
 
         Args:
             points: ``(N, 2)`` ordered closed contour of the object (pixels), N >= 16.
+            allow_split: False when the caller knows the contour is cut by an occluder
+                (its corners are not the object's kinks): no part is split in this frame.
 
         Returns:
             :class:`FrameState`.
@@ -379,7 +381,7 @@ class ArticulatedTracker:
         model, weights, rms = self._fit(points, init, ids, accept=accept)
         self._store(model, rms)
         self._filter(init)
-        split = self._monitor(points, model, weights, t)
+        split = self._monitor(points, model, weights, t) if allow_split else None
         if split is not None:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
