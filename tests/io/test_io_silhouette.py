@@ -105,3 +105,24 @@ def test_errors(scene, shapes):
         segment_foreground(np.zeros((60, 80, 4), np.uint8))
     with pytest.raises(ValueError, match="shadow_ratio"):
         Segmenter(shadow_ratio=1.5)
+
+
+def test_faint_shaded_side_joins_the_object():
+    """A bar whose lower half is shaded down to a few noise levels above the background:
+    the hysteresis recovers it (no user mask), and turning it off loses it."""
+    rng = np.random.default_rng(5)
+    h, w = 120, 160
+    bg = np.full((h, w, 3), 0.2)
+    img = bg.copy()
+    yy, xx = np.mgrid[0:h, 0:w]
+    bar = (np.abs(yy - 60) <= 10) & (xx > 20) & (xx < 140)
+    shade = np.clip((70 - yy) / 20.0, 0.0, 1.0)  # bright top, faint bottom
+    img[bar] = 0.2 + (0.06 + 0.5 * shade[bar])[:, None] * np.array([1.0, 0.7, 0.4])
+    img = np.clip(img + rng.normal(0, 4 / 255, img.shape), 0, 1)
+    frame = (img * 255).round().astype(np.uint8)
+    with_h = Segmenter().segment(frame).mask
+    without = Segmenter(weak_threshold=None).segment(frame).mask
+    recall = lambda m: (m & bar).sum() / bar.sum()  # noqa: E731
+    assert recall(with_h) > recall(without) + 0.05
+    assert recall(with_h) > 0.9
+    assert (with_h & ~bar).sum() < 0.03 * bar.sum()

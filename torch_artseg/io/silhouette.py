@@ -148,6 +148,10 @@ class Segmenter:
         max_area: an object covering more than this fraction (default 0.9) is rejected
             with :class:`InputError` (the background could not be told apart).
         fill_holes: fill holes of the silhouette (default True).
+        contrast_fraction: the threshold's place between background and the object's
+            typical contrast (default 0.5).
+        weak_threshold: hysteresis where the object's edge is faint (a dark shaded side):
+            connected pixels above this distance (noise units) join it (default 4; None: off).
     """
 
     def __init__(
@@ -162,10 +166,12 @@ class Segmenter:
         max_area: float = 0.9,
         fill_holes: bool = True,
         contrast_fraction: float = 0.5,
+        weak_threshold: float | None = 4.0,
     ) -> None:
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
         self.contrast_fraction = contrast_fraction
+        self.weak_threshold = weak_threshold
         if not isinstance(degree, int) or not 0 <= degree <= 6:
             raise ValueError(f"degree: expected an int in [0, 6], got {degree!r}")
         if not 0.0 < border < 0.5:
@@ -458,6 +464,8 @@ class Segmenter:
         np.putmask(score, shadow & (score > 0.45), np.float32(0.45))
         region = cv2.dilate(coarse, self._kernel5)
         mask = (((score > 0.5) & (region > 0)) | (core > 0)).astype(np.uint8)
+        if self.weak_threshold is not None:
+            mask = self._grow_faint(mask, z, shadow, score)
         mask, big = _keep_components(mask, self.keep_ratio)
         if self.fill_holes:
             mask = _fill_holes(mask)
@@ -475,6 +483,28 @@ class Segmenter:
             threshold=float(t_low),
         )
         return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5))
+
+    def _grow_faint(self, mask: np.ndarray, z: np.ndarray, shadow: np.ndarray, score: np.ndarray) -> np.ndarray:
+        """Hysteresis where the object is faint: pixels above ``weak_threshold`` (noise
+        units), not shadow, that touch the object where its own edge is faint (the
+        brightest object pixel within 2 px is below 6x the threshold: a dark, shaded side
+        barely off the background) join it, and their score is lifted over 0.5. Next to a
+        contrasted edge nothing grows, so blurred edges stay where they are."""
+        wt = np.float32(self.weak_threshold)
+        near = cv2.dilate(z * mask.astype(np.float32), self._kernel5)
+        faint_edge = (near > 0) & (near < 6.0 * wt)
+        grown = mask.copy()
+        for _ in range(6):  # grow a few pixels, one ring at a time
+            ring = cv2.dilate(grown, self._kernel3) & ~grown.astype(bool)
+            ring = ring.astype(bool) & (z > wt) & ~shadow & faint_edge
+            if not ring.any():
+                break
+            grown[ring] = 1
+            near = cv2.dilate(z * grown.astype(np.float32), self._kernel5)
+            faint_edge = (near > 0) & (near < 6.0 * wt)
+        added = (grown > 0) & (mask == 0)
+        np.putmask(score, added, np.maximum(score, np.float32(0.55)))
+        return grown
 
     def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
         """Segment one frame; returns the ``bool (H, W)`` mask (see :meth:`segment`)."""
