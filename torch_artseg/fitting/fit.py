@@ -335,16 +335,11 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if local and model.local is not None:
         stages.append(("local", names + ["local"]))
 
-    def search(samples: Tensor):
-        with torch.no_grad():
-            return closest_points(points, samples.detach(), closed=closed)
-
     def energies(include_local: bool) -> tuple[Tensor, Tensor, Tensor]:
         samples = model(u_s)
         scale = o.robust_scale * (model.a0 * model.a1).detach()
-        idx = search(samples).index
         de = data_energy(points, samples, mask=mask, weights=w, robust=o.robust, robust_scale=scale,
-                         closed=closed, index=idx)
+                         closed=closed)
         if include_local and model.local is not None:
             ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
         else:
@@ -394,7 +389,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             if it % o.refresh == 0:
                 with torch.no_grad():
                     samples_now = model(u_s)
-                    corr = search(samples_now)
+                    corr = closest_points(points, samples_now, closed=closed)
                     if model.dim == 2:
                         u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
                     else:

@@ -632,14 +632,6 @@ class ArticulatedTracker:
         """World position ``(d,)``: midpoint of the joint's point on each part."""
         return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
 
-    def axis_segments(self) -> list:
-        """Each live part's capsule for labelling (see :func:`~torch_artseg.segmentation.labels.capsules`);
-        joints not yet established cut the axes too."""
-        from .labels import capsules
-
-        params = cat_params([p.params for p in self.parts])
-        return capsules(params, [p.id for p in self.parts], [(j, self.joint_position(j)) for j in self.joints])
-
     def _update_joints(self, t: int) -> None:
         o = self.options
         for j in self.joints:
