@@ -206,3 +206,37 @@ def test_window_search_matches_full_search_for_small_moves():
     torch.testing.assert_close(win.point, ref.point)
     with pytest.raises(ValueError):
         closest_points(data, moved, index=full.index, window=0)
+
+
+def test_vertex_search_is_exact_on_a_dense_contour():
+    u = torch.arange(192, dtype=torch.float64) * (2 * math.pi / 192)
+    verts = torch.stack([20 * torch.cos(u), 50 * torch.sin(u)], -1).unsqueeze(0) + 100
+    g = torch.Generator().manual_seed(1)
+    uu = torch.rand(1, 400, generator=g, dtype=torch.float64) * 2 * math.pi
+    data = torch.stack([20 * torch.cos(uu), 50 * torch.sin(uu)], -1) + 100
+    data = data + 2.0 * torch.randn(data.shape, generator=g, dtype=torch.float64)
+    exact = closest_points(data, verts)
+    fast = closest_points(data, verts, search="vertex")
+    torch.testing.assert_close(fast.sq_dist, exact.sq_dist, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fast.point, exact.point, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vertex_search_error_is_within_its_stated_bound(seed):
+    # irregular, non-convex polygons with long segments: the vertex search may
+    # miss, by at most min(l / 2, l^2 / (8 r)) in distance (l the longest segment)
+    data, verts = _problem(B=4, N=200, M=13, seed=seed)
+    exact = closest_points(data, verts)
+    fast = closest_points(data, verts, search="vertex")
+    r, dv = exact.sq_dist.sqrt(), fast.sq_dist.sqrt()
+    seg = (torch.roll(verts, -1, 1) - verts).norm(dim=-1).amax(-1, keepdim=True)
+    bound = torch.minimum(seg / 2, seg ** 2 / (8 * r.clamp_min(1e-12)))
+    assert bool((dv >= r - 1e-9).all())
+    assert bool((dv - r <= bound + 1e-9).all())
+    assert bool((dv - r > 1e-9).any())  # the test polygons do make it miss somewhere
+
+
+def test_unknown_search_is_rejected():
+    data, verts = _problem()
+    with pytest.raises(ValueError, match="search"):
+        closest_points(data, verts, search="grid")

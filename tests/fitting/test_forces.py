@@ -282,3 +282,20 @@ def test_option_and_input_errors():
         DataForceLoss()(bad, samples)
     with pytest.raises(ValueError, match="shape"):
         DataForceLoss()(data[0], samples[0])
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_energy_gradient_equals_gradient_through_the_full_projection(closed):
+    # data_energy differentiates the distance at the found segment position only
+    # (envelope theorem); it must give the gradient of the fully differentiable
+    # nearest-point distance, for the data and the samples
+    p = _params(3)
+    data = _data(p, 60, sigma=2.0).requires_grad_(True)
+    samples = _samples(p).requires_grad_(True)
+    e = data_energy(data, samples, closed=closed)
+    gd, gs = torch.autograd.grad(e.sum(), (data, samples))
+    ref = 0.5 * closest_points(data, samples, closed=closed).sq_dist.sum()
+    rd, rs = torch.autograd.grad(ref, (data, samples))
+    torch.testing.assert_close(e.detach(), 0.5 * closest_points(data, samples, closed=closed).sq_dist.sum(-1).detach())
+    torch.testing.assert_close(gd, rd, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(gs, rs, rtol=1e-10, atol=1e-10)

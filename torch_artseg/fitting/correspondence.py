@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_floating, check_same_device_dtype, check_shape
+from .._ops import dot, sqnorm
 
 __all__ = ["Correspondence", "closest_points"]
 
@@ -64,7 +65,7 @@ def _nearest_sample(data: Tensor, samples: Tensor, max_elements: int) -> Tensor:
     M = samples.shape[1]
     centre = samples.mean(1, keepdim=True)
     A = samples - centre
-    a2 = A.square().sum(-1).unsqueeze(1)  # (B, 1, M)
+    a2 = sqnorm(A).unsqueeze(1)  # (B, 1, M)
     At = A.transpose(1, 2)
     P_all = data - centre
     step = min(N, _chunk(B, M, max_elements))
@@ -77,7 +78,7 @@ def _nearest_sample(data: Tensor, samples: Tensor, max_elements: int) -> Tensor:
         n = P.shape[1]
         # |p - a|^2 - |p|^2 (the row constant |p|^2 does not change the argmin)
         d = torch.baddbmm(a2, P, At, alpha=-2.0, out=_view(buf, B, n, M))
-        out[:, s:s + n] = d.argmin(dim=-1)
+        out[:, s:s + n] = d.min(dim=-1).indices  # (faster than argmin, same first-minimum rule)
     return out
 
 
@@ -90,9 +91,9 @@ def _nearest_segment(data: Tensor, samples: Tensor, max_elements: int) -> Tensor
     centre = samples.mean(1, keepdim=True)
     A = samples - centre
     AB = torch.roll(A, -1, dims=1) - A
-    len2 = AB.square().sum(-1).clamp_min(tiny).unsqueeze(1)  # (B, 1, M)
-    a2 = A.square().sum(-1).unsqueeze(1)
-    a_ab = (A * AB).sum(-1).unsqueeze(1)
+    len2 = sqnorm(AB).clamp_min(tiny).unsqueeze(1)  # (B, 1, M)
+    a2 = sqnorm(A).unsqueeze(1)
+    a_ab = dot(A, AB).unsqueeze(1)
     At, ABt = A.transpose(1, 2), AB.transpose(1, 2)
     P_all = data - centre
     step = min(N, _chunk(B, M, max_elements))
@@ -108,7 +109,7 @@ def _nearest_segment(data: Tensor, samples: Tensor, max_elements: int) -> Tensor
         t = torch.div(pab, len2, out=_view(b_t, B, n, M)).clamp_(0.0, 1.0)
         # |p - a - t ab|^2 - |p|^2 = pa + t (t |ab|^2 - 2 pab), formed in place in pab
         d = pab.mul_(-2.0).addcmul_(t, len2).mul_(t).add_(pa)
-        out[:, s:s + n] = d.argmin(dim=-1)
+        out[:, s:s + n] = d.min(dim=-1).indices  # (faster than argmin, same first-minimum rule)
     return out
 
 
@@ -131,14 +132,14 @@ def _window_segment(data: Tensor, samples: Tensor, index: Tensor, window: int) -
 
 def _project_segment(p: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     ab = b - a
-    denom = (ab * ab).sum(-1).clamp_min(torch.finfo(p.dtype).tiny)
-    s = (((p - a) * ab).sum(-1) / denom).clamp(0.0, 1.0)
+    denom = sqnorm(ab).clamp_min(torch.finfo(p.dtype).tiny)
+    s = (dot(p - a, ab) / denom).clamp(0.0, 1.0)
     return a + s.unsqueeze(-1) * ab, s
 
 
 def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
                    max_elements: int = 1 << 17, index: Tensor | None = None,
-                   window: int | None = None) -> Correspondence:
+                   window: int | None = None, search: str = "segment") -> Correspondence:
     """Nearest point of each datum on each model.
 
     Args:
@@ -158,6 +159,13 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
         window: keyword-only; with ``index`` and ``closed``, search the ``2 window``
             segments around ``index`` instead (a local search for correspondences
             that move little between iterations: O(N window) instead of O(N M)).
+        search: keyword-only, for contours without ``index``: ``"segment"``
+            (default) searches every segment, the exact nearest point;
+            ``"vertex"`` finds the nearest sample, then the nearest point on its
+            two segments, about twice as fast. Its distance ``d`` exceeds the
+            exact one ``r`` only where another part of the contour passes
+            within ``sqrt(r^2 + l^2 / 4)`` of the datum (``l`` the longest
+            segment), and then by at most ``min(l / 2, l^2 / (8 r))``.
 
     Returns:
         :class:`Correspondence`; ``point`` and ``sq_dist`` are differentiable
@@ -171,8 +179,12 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
         raise ValueError(f"samples: expected at least 2 model samples, got {samples.shape[1]}")
     if not max_elements >= 1:
         raise ValueError(f"max_elements: expected >= 1, got {max_elements}")
+    if search not in ("segment", "vertex"):
+        raise ValueError(f"search: expected 'segment' or 'vertex', got {search!r}")
     B, N, d = data.shape
     M = samples.shape[1]
+    if index is None and closed and search == "vertex":
+        index = _nearest_sample(data, samples, max_elements)
 
     def take(i: Tensor) -> Tensor:
         return torch.gather(samples, 1, i.unsqueeze(-1).expand(B, N, d))
@@ -189,15 +201,15 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
             upper = s > 0.5
             idx = torch.where(upper, (j + 1) % M, j)
             t = idx.to(data.dtype) + torch.where(upper, s - 1.0, s)
-            return Correspondence(idx, t, point, (data - point).square().sum(-1))
+            return Correspondence(idx, t, point, sqnorm(data - point))
         idx = torch.remainder(index, M)
         x = take(idx)
         if not closed:
-            return Correspondence(idx, idx.to(data.dtype), x, (data - x).square().sum(-1))
+            return Correspondence(idx, idx.to(data.dtype), x, sqnorm(data - x))
         p_prev, s_prev = _project_segment(data, x, take((idx - 1) % M))
         p_next, s_next = _project_segment(data, x, take((idx + 1) % M))
-        d_prev = (data - p_prev).square().sum(-1)
-        d_next = (data - p_next).square().sum(-1)
+        d_prev = sqnorm(data - p_prev)
+        d_next = sqnorm(data - p_next)
         use_next = d_next <= d_prev
         point = torch.where(use_next.unsqueeze(-1), p_next, p_prev)
         t = idx.to(data.dtype) + torch.where(use_next, s_next, -s_prev)
@@ -206,11 +218,11 @@ def closest_points(data: Tensor, samples: Tensor, *, closed: bool = True,
     if not closed:
         idx = _nearest_sample(data, samples, max_elements)
         x = take(idx)
-        return Correspondence(idx, idx.to(data.dtype), x, (data - x).square().sum(-1))
+        return Correspondence(idx, idx.to(data.dtype), x, sqnorm(data - x))
 
     j = _nearest_segment(data, samples, max_elements)
     point, s = _project_segment(data, take(j), take((j + 1) % M))
     upper = s > 0.5
     idx = torch.where(upper, (j + 1) % M, j)
     t = idx.to(data.dtype) + torch.where(upper, s - 1.0, s)
-    return Correspondence(idx, t, point, (data - point).square().sum(-1))
+    return Correspondence(idx, t, point, sqnorm(data - point))

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_floating, check_shape
+from .._ops import sqnorm
 from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
                            part_points)
@@ -84,7 +85,10 @@ class FitOptions:
     scale relative to the part's half-width (``robust_scale * a0 a1``);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
     (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
-    fit_bending / fit_taper / fit_shape: which global groups move.
+    fit_bending / fit_taper / fit_shape: which global groups move; search:
+    correspondence search of 2D contours, ``"vertex"`` (default: nearest model
+    sample then its two segments, twice as fast, the exact nearest point on a
+    densely sampled contour, see :func:`closest_points`) or ``"segment"``.
     """
 
     n_samples: int = 192
@@ -97,6 +101,7 @@ class FitOptions:
     fit_bending: bool = True
     fit_taper: bool = True
     fit_shape: bool = True
+    search: str = "vertex"
 
 
 def _valid_points(points: Tensor, mask: Tensor | None) -> Tensor:
@@ -204,32 +209,35 @@ def _fd_step(name: str, half_length: Tensor) -> Tensor:
     return 1e-5 * half_length ** p
 
 
-def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str]) -> Tensor:
+def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str], items: Tensor | None = None) -> Tensor:
     """``(B, N, d, P)`` Jacobian of the model points at ``u_corr`` w.r.t. the named
-    global parameters (flattened per item, in order), by central differences
-    evaluated in one batched call (it only sets the damping, a preconditioner)."""
+    global parameters (flattened per item, in order), by forward differences
+    evaluated in one batched call (it only sets the damping, a preconditioner).
+    ``items``: optional ``(b,)`` long indices of the items to evaluate (``u_corr`` is then ``(b, N)``)."""
     base = model.params.detach()
+    if items is not None:
+        base = base.select(items)
     B = base.pose.translation.shape[0]
     hl = base.half_length()
-    plus, minus, steps = [], [], []
+    moved, steps = [], []
     for name in names:
         val = getattr(model, name).detach()
+        if items is not None:
+            val = val[items]
         flat = val.reshape(B, -1)
-        h = _fd_step(name, hl)
-        # b1 is only ever moved down and b2 up, so that b1 <= b2 holds
-        shift = {"b1": -1.0, "b2": 1.0}.get(name, 0.0)
+        # b1 is only ever moved down, the others up (b2 too), so that b1 <= b2 holds
+        h = _fd_step(name, hl) * (-1.0 if name == "b1" else 1.0)
         for k in range(flat.shape[1]):
-            for sign, bucket in ((1.0, plus), (-1.0, minus)):
-                v = flat.clone()
-                v[:, k] = v[:, k] + (sign + shift) * h
-                bucket.append(_replace(base, name, v.reshape(val.shape)))
+            v = flat.clone()
+            v[:, k] = v[:, k] + h
+            moved.append(_replace(base, name, v.reshape(val.shape)))
             steps.append(h)
     P = len(steps)
-    stacked = cat_params(plus + minus)  # (2 P B) items, parameter-major
-    u_rep = u_corr.repeat(2 * P, *([1] * (u_corr.dim() - 1)))
-    x = part_points(stacked, u_rep, fem=model.fem).reshape(2, P, B, *u_corr.shape[1:2], -1)
+    stacked = cat_params(moved + [base])  # ((P + 1) B) items, parameter-major, the base last
+    u_rep = u_corr.repeat(P + 1, *([1] * (u_corr.dim() - 1)))
+    x = part_points(stacked, u_rep, fem=model.fem).reshape(P + 1, B, *u_corr.shape[1:2], -1)
     h = torch.stack(steps, 0).reshape(P, B, 1, 1)
-    J = (x[0] - x[1]) / (2.0 * h)  # (P, B, N, d)
+    J = (x[:P] - x[P:]) / h  # (P, B, N, d): forward differences
     return J.permute(1, 2, 3, 0)
 
 
@@ -258,7 +266,40 @@ def _polyline_normals(samples: Tensor, index: Tensor) -> Tensor:
     prv = torch.gather(samples, 1, ((index - 1) % M).unsqueeze(-1).expand(*index.shape, 2))
     t = nxt - prv
     n = torch.stack([t[..., 1], -t[..., 0]], -1)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
+    return n / sqnorm(n).sqrt().unsqueeze(-1).clamp_min(torch.finfo(n.dtype).tiny)
+
+
+class _IndexCache:
+    """Correspondence indices of the data at the accepted parameters of a fit.
+
+    A full search runs only for the items whose parameters may have moved (the
+    optimizer's unconverged items); the others keep their indices, which give
+    exactly the same nearest points (``closest_points(index=...)`` re-projects
+    onto the two segments next to the cached vertex) at a fraction of the cost.
+    """
+
+    def __init__(self, points: Tensor, closed: bool, search: str) -> None:
+        self.points, self.closed, self.how = points, closed, search
+        self.current: Tensor | None = None
+        self.trial: Tensor | None = None
+
+    @torch.no_grad()
+    def search(self, samples: Tensor, active: Tensor | None) -> Tensor:
+        if self.current is None or active is None or bool(active.all()):
+            idx = closest_points(self.points, samples, closed=self.closed, search=self.how).index
+        else:
+            idx = self.current.clone()
+            a = active.nonzero().squeeze(-1)
+            if a.numel():
+                idx[a] = closest_points(self.points[a], samples[a], closed=self.closed, search=self.how).index
+        self.trial = idx
+        return idx
+
+    def accept(self, ok: Tensor) -> None:
+        """Adopt the last evaluated indices for the items whose step was accepted ``(B,)``."""
+        if self.trial is None:
+            return
+        self.current = self.trial if self.current is None else torch.where(ok.unsqueeze(-1), self.trial, self.current)
 
 
 def _local_diag(model: PartModel, u_corr: Tensor, w: Tensor) -> Tensor:
@@ -335,11 +376,15 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if local and model.local is not None:
         stages.append(("local", names + ["local"]))
 
-    def energies(include_local: bool) -> tuple[Tensor, Tensor, Tensor]:
+    cache = _IndexCache(points, closed, o.search)
+
+    def energies(include_local: bool, index: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         samples = model(u_s)
         scale = o.robust_scale * (model.a0 * model.a1).detach()
+        if index is None:
+            index = cache.search(samples.detach(), None if opt.converged is None else ~opt.converged)
         de = data_energy(points, samples, mask=mask, weights=w, robust=o.robust, robust_scale=scale,
-                         closed=closed)
+                         closed=closed, index=index)
         if include_local and model.local is not None:
             ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
         else:
@@ -374,7 +419,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
 
         def closure():
             opt.zero_grad(set_to_none=False)
-            de, ke, _ = energies(include_local)
+            # the first evaluation of a stage is at the accepted parameters
+            de, ke, _ = energies(include_local, cache.current if opt.converged is None else None)
             e = de + ke
             e.sum().backward()
             if fixed:
@@ -389,7 +435,9 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             if it % o.refresh == 0:
                 with torch.no_grad():
                     samples_now = model(u_s)
-                    corr = closest_points(points, samples_now, closed=closed)
+                    if cache.current is None:
+                        cache.current = closest_points(points, samples_now, closed=closed, search=o.search).index
+                    corr = closest_points(points, samples_now, closed=closed, index=cache.current)
                     if model.dim == 2:
                         u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
                     else:
@@ -401,23 +449,33 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                     ws = ws * (w.sum(-1, keepdim=True) / ws.sum(-1, keepdim=True).clamp_min(1e-12))
                     uc = torch.gather(u_corr, 1, sub.index) if model.dim == 2 else \
                         torch.gather(u_corr, 1, sub.index.unsqueeze(-1).expand(-1, -1, u_corr.shape[-1]))
-                    J = _global_jacobian(model, uc, glob)  # (B, n, d, P)
+                    # only the items still moving need a new damping (the others' steps are zero)
+                    D_prev = opt.param_groups[0]["damping"]
+                    items = None
+                    if isinstance(D_prev, Tensor) and opt.converged is not None and bool(opt.converged.any()):
+                        items = (~opt.converged).nonzero().squeeze(-1)
+                    sel = (lambda t: t) if items is None else (lambda t: t[items])
+                    J = _global_jacobian(model, sel(uc), glob, items)  # (b, n, d, P)
                     if closed:
                         # point-to-line Gauss-Newton: only the normal component of a
                         # model point's motion changes its distance to the datum
-                        nrm = _polyline_normals(samples_now, torch.gather(corr.index, 1, sub.index))
+                        nrm = _polyline_normals(sel(samples_now), sel(torch.gather(corr.index, 1, sub.index)))
                         J = (nrm.unsqueeze(-1) * J).sum(2, keepdim=True)
                     J = J.flatten(1, 2)
-                    wj = ws.repeat_interleave(J.shape[1] // ws.shape[1], dim=1).unsqueeze(-1)
+                    wj = sel(ws).repeat_interleave(J.shape[1] // ws.shape[1], dim=1).unsqueeze(-1)
                     D = J.transpose(1, 2) @ (wj * J)
                     hl = model.params.half_length().detach()
                     floor = torch.cat([_damping_floor(n, n_data, hl).unsqueeze(-1).expand(B, getattr(model, n)[0].numel())
                                        for n in glob], -1)
-                    D = D + torch.diag_embed(floor)
+                    D = D + torch.diag_embed(sel(floor))
                     if hold is not None:
                         # decouple held entries: zero their rows/columns, unit diagonal
-                        keep = (~hold).to(D.dtype)
-                        D = D * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(hold.to(D.dtype))
+                        keep = (~sel(hold)).to(D.dtype)
+                        D = D * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(sel(hold).to(D.dtype))
+                    if items is not None:
+                        D_full = D_prev.clone()
+                        D_full[items] = D
+                        D = D_full
                     opt.param_groups[0]["damping"] = D
                     if include_local:
                         d = _local_diag(model, u_corr, w)
@@ -427,11 +485,12 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         opt.param_groups[1]["damping"] = d
             was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
             opt.step(closure)
+            cache.accept(opt.accepted)
             iterations += was_active.long()
             if log:
                 with torch.no_grad():
-                    de, ke, _ = energies(include_local)
-                    rms = _rms(model, points, mask, u_s, closed)
+                    de, ke, _ = energies(include_local, cache.current)
+                    rms = _rms(model, points, mask, u_s, closed, cache.current)
                 hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
             if bool(opt.converged.all()):
                 break
@@ -439,16 +498,15 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     for p in model.parameters():
         p.requires_grad_(True)
     with torch.no_grad():
-        de, ke, _ = energies(local and model.local is not None)
-        rms = _rms(model, points, mask, u_s, closed)
+        de, ke, _ = energies(local and model.local is not None, cache.current)
+        rms = _rms(model, points, mask, u_s, closed, cache.current)
     return FitResult(model, model.params.detach(), rms, iterations, converged, de + ke, hist)
 
 
 @torch.no_grad()
-def _rms(model: PartModel, points: Tensor, mask: Tensor, u_s: Tensor, closed: bool) -> Tensor:
-    from .correspondence import closest_points
-
-    corr = closest_points(points, model(u_s), closed=closed)
+def _rms(model: PartModel, points: Tensor, mask: Tensor, u_s: Tensor, closed: bool,
+         index: Tensor | None = None) -> Tensor:
+    corr = closest_points(points, model(u_s), closed=closed, index=index)
     m = mask.to(points.dtype)
     return torch.sqrt((corr.sq_dist * m).sum(-1) / m.sum(-1).clamp_min(1.0))
 

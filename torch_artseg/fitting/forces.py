@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_finite, check_floating, check_positive, check_shape
+from .._ops import sqnorm
 from .correspondence import closest_points
 
 __all__ = ["robust_rho", "data_energy", "DataForceLoss"]
@@ -40,6 +41,30 @@ def robust_rho(sq: Tensor, *, kind: str | None, scale: Tensor | float) -> Tensor
         c = torch.sqrt(c2)
         return torch.where(r <= c, sq, 2.0 * c * r - c2)
     raise ValueError(f"robust: expected one of {_ROBUST}, got {kind!r}")
+
+
+def _sq_dist(data: Tensor, samples: Tensor, *, closed: bool, index: Tensor | None) -> Tensor:
+    """``(B, N)`` squared distances to the nearest model points, differentiable.
+
+    The nearest point is found without autograd; the distance is then formed
+    from the winning segment's two vertices at the (constant) position ``s``
+    along it. By the envelope theorem this has the gradient of the exact
+    distance with respect to data and samples (``d|r|^2/ds = 0`` at the
+    optimum, or ``s`` is clamped at an end), with a far smaller graph.
+    """
+    with torch.no_grad():
+        corr = closest_points(data, samples, closed=closed, index=index)
+    B, N, d = data.shape
+    if not closed:
+        x = torch.gather(samples, 1, corr.index.unsqueeze(-1).expand(B, N, d))
+        return sqnorm(data - x)
+    M = samples.shape[1]
+    j = torch.floor(corr.t)
+    s = (corr.t - j).unsqueeze(-1)
+    j = torch.remainder(j.long(), M)
+    a = torch.gather(samples, 1, j.unsqueeze(-1).expand(B, N, d))
+    b = torch.gather(samples, 1, torch.remainder(j + 1, M).unsqueeze(-1).expand(B, N, d))
+    return sqnorm(data - (a + s * (b - a)))
 
 
 def data_energy(data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
@@ -78,8 +103,7 @@ def data_energy(data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
         check_finite(weights, "weights")
         if bool((weights < 0).any()):
             raise ValueError(f"weights: expected values >= 0, got minimum {float(weights.min()):.6g}")
-    corr = closest_points(data, samples, closed=closed, index=index)
-    sq = corr.sq_dist
+    sq = _sq_dist(data, samples, closed=closed, index=index)
     if robust is not None and not isinstance(robust_scale, (int, float)):
         robust_scale = torch.as_tensor(robust_scale).reshape(-1, *([1] * (sq.dim() - 1)))
     rho = robust_rho(sq, kind=robust, scale=robust_scale)

@@ -27,6 +27,7 @@ import torch.autograd.forward_ad as fwAD
 from torch import Tensor, nn
 
 from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
+from .._ops import rotate, sqnorm
 from ..geometry.deformations import bending_zone, check_bending_params, piecewise_bend, taper
 from ..geometry.primitives import superellipse, superquadric
 from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
@@ -259,8 +260,8 @@ def part_points(p: PartParams, u: Tensor, *, fem: ContourFEM | GridFEM | None = 
     if frame == "model":
         return s
     R = p.rotation_matrix()
-    # x = c + R s, written as a broadcast product (faster than a tiny batched matmul)
-    return p.pose.translation.unsqueeze(-2) + (s.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)
+    # x = c + R s, unrolled over the coordinates (faster than a tiny batched matmul)
+    return p.pose.translation.unsqueeze(-2) + rotate(R, s)
 
 
 def _grid_uv(n: int | tuple[int, int], dtype, device) -> Tensor:
@@ -443,7 +444,7 @@ class PartModel(nn.Module):
                 t = _central_difference(model_points, u, direction, self.dim)
             else:
                 t = torch.func.jvp(model_points, (u,), (direction,))[1]
-            return (t.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)
+            return rotate(R, t)
 
         if self.dim == 2:
             t = tangent(torch.ones_like(u))
@@ -453,7 +454,7 @@ class PartModel(nn.Module):
             tu = tangent(torch.stack([one, zero], -1))
             tv = tangent(torch.stack([zero, one], -1))
             nrm = torch.linalg.cross(tv, tu)
-        return nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(nrm.dtype).tiny)
+        return nrm / sqnorm(nrm).sqrt().unsqueeze(-1).clamp_min(torch.finfo(nrm.dtype).tiny)
 
     def zone(self, u: Tensor) -> Tensor:
         """Zone ``(B, N)`` (0 fixed, 1 bending, 2 relocation) of the model points at ``u``."""
