@@ -12,8 +12,9 @@ distances to the nearest point of the model contour, sampled at 192 points and
 joined into a closed polyline (fit_part's ``n_samples``):
 
 - ``torch``: one batched ``fit_part(points)`` call with default options
-  (``torch_tuned`` adds the option ``refresh=1``: the Gauss-Newton damping is
-  rebuilt at every step).
+  (correspondences by the vertex-seeded search); ``torch_exact`` uses the
+  exhaustive segment search (``search="segment"``), to show that the faster
+  search changes nothing in the result.
 - ``scipy``: for each item, ``least_squares`` (trust-region reflective, bounds
   like fit_part's projection, ``x_scale="jac"``) on a numpy port of the same
   model formulas; residuals = exact point-to-polyline distances (vectorised
@@ -253,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=None, help="points per contour (default 500)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-tuned", action="store_true", help="skip the torch_tuned (refresh=1) rows")
+    ap.add_argument("--no-exact", action="store_true", help="skip the torch_exact (search='segment') rows")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "bench_fit.csv")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([1, 4, 16] if args.quick else [1, 4, 16, 64, 256])
@@ -272,8 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     fit_part(warm, max_iter=3)
     run_scipy(warm[:1])
 
-    methods = [("torch", {}), ("torch_tuned", {"refresh": 1})]
-    if args.no_tuned:
+    methods = [("torch", {}), ("torch_exact", {"search": "segment"})]
+    if args.no_exact:
         methods = methods[:1]
     rows = []
     for B in sizes:
