@@ -28,3 +28,17 @@ def test_gradcheck():
     R = torch.randn(2, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(dot, (a, b))
     assert torch.autograd.gradcheck(rotate, (R, a))
+
+
+@pytest.mark.parametrize("shapes", [((3, 1), (1, 4)), ((), (2, 3)), ((5, 1, 2), (4, 1)), ((2,), (2,), (1,)), ()])
+def test_broadcast_shapes_matches_torch(shapes):
+    from torch_artseg._checks import broadcast_shapes
+    assert broadcast_shapes(*shapes) == torch.broadcast_shapes(*shapes)
+
+
+def test_broadcast_shapes_rejects_like_torch():
+    from torch_artseg._checks import broadcast_shapes
+    with pytest.raises(RuntimeError):
+        torch.broadcast_shapes((3,), (4,))
+    with pytest.raises(RuntimeError):
+        broadcast_shapes((3,), (4,))

@@ -89,3 +89,23 @@ def check_positive(x: Tensor, name: str, *, allow_zero: bool = False) -> None:
     if bool(bad.any()):
         rel = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name}: expected values {rel}, got minimum {float(x.min()):.6g}")
+
+
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """``torch.broadcast_shapes`` in plain Python (torch's goes through its
+    reference implementation, ~100 µs a call, too slow for per-step checks).
+
+    Raises:
+        RuntimeError: shapes that do not broadcast (like torch's).
+    """
+    n = max((len(s) for s in shapes), default=0)
+    out = [1] * n
+    for s in shapes:
+        for i, k in enumerate(s, start=n - len(s)):
+            k = int(k)
+            if k == out[i] or k == 1:
+                continue
+            if out[i] != 1:
+                raise RuntimeError(f"shapes {[tuple(x) for x in shapes]} do not broadcast")
+            out[i] = k
+    return torch.Size(out)

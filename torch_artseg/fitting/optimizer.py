@@ -94,6 +94,41 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         self._quiet: Tensor | None = None
         self.accepted: Tensor | None = None
 
+    # torch.optim.Optimizer wraps these two in ``torch._disable_dynamo``, whose first
+    # call imports torch._dynamo (seconds of start-up, for a feature unused here)
+    def add_param_group(self, param_group: dict) -> None:
+        """Add a parameter group (a dict with ``params`` and optional ``damping``, ``matrix``, ``name``)."""
+        if not isinstance(param_group, dict):
+            raise TypeError(f"param_group: expected a dict, got {type(param_group).__name__}")
+        params = param_group["params"]
+        if isinstance(params, set):
+            raise TypeError("param_group['params']: expected an ordered collection of tensors, got a set")
+        params = [params] if isinstance(params, Tensor) else list(params)
+        for q in params:
+            if not isinstance(q, Tensor):
+                raise TypeError(f"params: expected tensors, got {type(q).__name__}")
+            if not q.is_leaf:
+                raise ValueError("params: expected leaf tensors (the optimizer moves them in place)")
+        seen = {id(q) for g in self.param_groups for q in g["params"]}
+        if any(id(q) in seen for q in params):
+            raise ValueError("params: some tensors appear in more than one parameter group")
+        group = dict(param_group, params=params)
+        for k, v in self.defaults.items():
+            group.setdefault(k, v)
+        self.param_groups.append(group)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Reset the gradients of all parameters (to None, or to zeros with ``set_to_none=False``)."""
+        for g in self.param_groups:
+            for q in g["params"]:
+                if q.grad is None:
+                    continue
+                if set_to_none:
+                    q.grad = None
+                else:
+                    q.grad.detach_()
+                    q.grad.zero_()
+
     def _params(self):
         for g in self.param_groups:
             for p in g["params"]:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape, check_tensor
+from .._checks import (broadcast_shapes, check_finite, check_floating, check_positive, check_same_device_dtype,
+                       check_shape, check_tensor)
 
 __all__ = [
     "taper",
@@ -66,7 +67,7 @@ def _check_batch_params(points: Tensor, params: dict[str, Tensor]) -> None:
     check_same_device_dtype(points, params, "points")
     for name, v in params.items():
         try:
-            ok = tuple(torch.broadcast_shapes(v.shape, batch)) == batch
+            ok = tuple(broadcast_shapes(v.shape, batch)) == batch
         except RuntimeError:
             ok = False
         if not ok:

@@ -31,6 +31,7 @@ from kornia.geometry.camera.perspective import project_points as _kornia_project
 from torch import Tensor
 
 from torch_artseg._checks import (
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_positive,
@@ -149,7 +150,7 @@ def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Extrinsics:
         check_shape(v, ("*", 3), name)
         check_finite(v, name)
     check_same_device_dtype(eye, {"target": target, "up": up}, "eye")
-    shape = torch.broadcast_shapes(eye.shape, target.shape, up.shape)
+    shape = broadcast_shapes(eye.shape, target.shape, up.shape)
     eye, target, up = eye.expand(shape), target.expand(shape), up.expand(shape)
     fwd = target - eye
     fwd_len = torch.linalg.vector_norm(fwd, dim=-1)
@@ -262,7 +263,7 @@ class OrthographicCamera:
         else:
             check_same_device_dtype(points, {"rotation": self.rotation}, "points")
             d = self.rotation[..., 2, :]
-        shape = torch.broadcast_shapes(d[..., None, :].shape, points.shape)
+        shape = broadcast_shapes(d[..., None, :].shape, points.shape)
         return d[..., None, :].expand(shape)
 
 

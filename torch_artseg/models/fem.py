@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from .._checks import (
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_positive,
@@ -138,7 +139,7 @@ def _physical_basis(t: Tensor, h: float, derivative: int) -> Tensor:
 
 def _gather(qf: Tensor, idx: Tensor) -> Tensor:
     """``qf`` ``(*qb, M, D)``, ``idx`` ``(*ib, N, L)`` -> ``(*broadcast, N, L, D)``."""
-    batch = torch.broadcast_shapes(qf.shape[:-2], idx.shape[:-2])
+    batch = broadcast_shapes(qf.shape[:-2], idx.shape[:-2])
     M, D = qf.shape[-2:]
     N, L = idx.shape[-2:]
     src = qf.expand(*batch, M, D)

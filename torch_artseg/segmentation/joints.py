@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from torch_artseg._checks import (
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_positive,
@@ -97,7 +98,7 @@ def _check_inputs(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor) -> tuple[int, 
     if T < 2:
         raise ValueError(f"R0: expected at least T = 2 frames, got T = {T}")
     try:
-        torch.broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
+        broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
     except RuntimeError as err:
         raise ValueError(
             "R0, c0, R1, c1: batch dimensions do not broadcast: "
@@ -199,7 +200,7 @@ def solve_joint(
     if not (math.isfinite(ridge) and ridge >= 0.0):
         raise ValueError(f"ridge: expected a finite value >= 0, got {ridge}")
     dtype, device = R0.dtype, R0.device
-    batch = torch.broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
+    batch = broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
 
     if weights is None:
         w = torch.ones((*batch, T), dtype=dtype, device=device)
@@ -211,7 +212,7 @@ def solve_joint(
         check_finite(weights, "weights")
         check_positive(weights, "weights", allow_zero=True)
         try:
-            batch = torch.broadcast_shapes(batch, weights.shape[:-1])
+            batch = broadcast_shapes(batch, weights.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"weights: batch dimensions {tuple(weights.shape[:-1])} do not broadcast "
@@ -232,7 +233,7 @@ def solve_joint(
             check_finite(q, name)
         check_same_device_dtype(R0, {"prior[0]": q0, "prior[1]": q1}, "R0")
         try:
-            batch = torch.broadcast_shapes(batch, q0.shape[:-1], q1.shape[:-1])
+            batch = broadcast_shapes(batch, q0.shape[:-1], q1.shape[:-1])
         except RuntimeError as err:
             raise ValueError(
                 f"prior: batch dimensions {tuple(q0.shape[:-1])}, {tuple(q1.shape[:-1])} do not "

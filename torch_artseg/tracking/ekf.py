@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from torch_artseg._checks import (
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_positive,
@@ -102,7 +103,7 @@ def _sym(A: Tensor) -> Tensor:
 
 def _broadcast(shapes: dict[str, tuple[int, ...]]) -> torch.Size:
     try:
-        return torch.broadcast_shapes(*shapes.values())
+        return broadcast_shapes(*shapes.values())
     except RuntimeError:
         shown = ", ".join(f"{k}: {tuple(v)}" for k, v in shapes.items())
         raise ValueError(f"batch dimensions do not broadcast ({shown})") from None

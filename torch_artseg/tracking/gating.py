@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from torch_artseg._checks import (
+    broadcast_shapes,
     check_finite,
     check_floating,
     check_same_device_dtype,
@@ -216,7 +217,7 @@ def gate_points(
     if cov.dim() != residuals.dim() + 1:
         cov = cov.unsqueeze(-3)  # shared by the N points
     try:
-        batch = torch.broadcast_shapes(residuals.shape[:-1], cov.shape[:-2])
+        batch = broadcast_shapes(residuals.shape[:-1], cov.shape[:-2])
     except RuntimeError:
         raise ValueError(
             f"cov: shape {tuple(cov.shape)} does not broadcast with residuals {tuple(residuals.shape)}"
