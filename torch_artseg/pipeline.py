@@ -52,7 +52,7 @@ from .io import (
 from .io.appearance import ColourModel
 from .io.results import SUMMARY_VERSION
 from .io.silhouette import largest_component as _largest_component
-from .models.part import PartModel, contour_u, part_points
+from .models.part import PartModel, contour_u_even, part_points
 from .segmentation.labels import capsules, label_pixels
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
 
@@ -188,7 +188,7 @@ def _outlines(state: FrameState, n: int) -> list[tuple[int, np.ndarray]]:
         return []
     params = state.params
     t = params.pose.translation
-    u = contour_u(n, dtype=t.dtype, device=t.device)
+    u = contour_u_even(params.shape, n)
     with torch.no_grad():
         if params.local is None:  # no FEM displacements: no validation, NaNs are dropped below
             pts = part_points(params, u)

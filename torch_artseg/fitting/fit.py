@@ -25,7 +25,7 @@ from torch import Tensor
 from .._checks import check_finite, check_floating, check_shape
 from .._ops import sqnorm
 from ..geometry.rotations import matrix_to_quaternion
-from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
+from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
                            part_points)
 from .correspondence import closest_points
 from .forces import data_energy
@@ -183,9 +183,11 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
 
 
 def _samples_u(model: PartModel, n: int) -> Tensor:
+    """Model coordinates of the samples: 2D ``(B, n)`` even in arc length on each
+    part's starting shape; 3D the shared ``(N, 2)`` grid."""
     dt, dev = model.translation.dtype, model.translation.device
     if model.dim == 2:
-        return contour_u(n, dtype=dt, device=dev)
+        return contour_u_even(model.params.shape, n)
     from ..models.part import _grid_uv
 
     return _grid_uv(n, dt, dev)
@@ -239,6 +241,19 @@ def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str], items: 
     h = torch.stack(steps, 0).reshape(P, B, 1, 1)
     J = (x[:P] - x[P:]) / h  # (P, B, N, d): forward differences
     return J.permute(1, 2, 3, 0)
+
+
+def _polyline_u(u_s: Tensor, t: Tensor) -> Tensor:
+    """Model parameter ``(B, N)`` at fractional sample positions ``t (B, N)`` along closed
+    polylines sampled at increasing ``u_s (B, n)`` (linear between samples, wrapping)."""
+    n = u_s.shape[-1]
+    t = torch.remainder(t, n)
+    i0 = torch.floor(t).long().clamp_max(n - 1)
+    f = t - i0.to(t.dtype)
+    i1 = torch.remainder(i0 + 1, n)
+    u0, u1 = torch.gather(u_s, 1, i0), torch.gather(u_s, 1, i1)
+    u1 = torch.where(i1 == 0, u1 + 2 * math.pi, u1)
+    return u0 + f * (u1 - u0)
 
 
 class _Subsample(NamedTuple):
@@ -439,7 +454,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         cache.current = closest_points(points, samples_now, closed=closed, search=o.search).index
                     corr = closest_points(points, samples_now, closed=closed, index=cache.current)
                     if model.dim == 2:
-                        u_corr = torch.remainder(corr.t, o.n_samples) * (2 * math.pi / o.n_samples) - math.pi
+                        u_corr = _polyline_u(u_s, corr.t)
                     else:
                         u_corr = u_s[corr.index]
                     # the damping is a preconditioner: ~64 correspondences per item

@@ -40,7 +40,7 @@ from .frames import InputError
 __all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score", "largest_component"]
 
 _N_FINE = 20000  # pixels of the regular subgrid used for statistics and the first fit
-_N_FIT = 3000  # pixels of the regular subgrid used for the per-frame refit
+_N_FIT = 3000
 
 
 class Segmentation(NamedTuple):
@@ -465,7 +465,7 @@ class Segmenter:
         region = cv2.dilate(coarse, self._kernel5)
         mask = (((score > 0.5) & (region > 0)) | (core > 0)).astype(np.uint8)
         if self.weak_threshold is not None:
-            mask = self._grow_faint(mask, z, shadow, score)
+            mask = self._grow_faint(mask, z, score, img, bg)
         mask, big = _keep_components(mask, self.keep_ratio)
         if self.fill_holes:
             mask = _fill_holes(mask)
@@ -484,19 +484,48 @@ class Segmenter:
         )
         return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5))
 
-    def _grow_faint(self, mask: np.ndarray, z: np.ndarray, shadow: np.ndarray, score: np.ndarray) -> np.ndarray:
-        """Hysteresis where the object is faint: pixels above ``weak_threshold`` (noise
-        units), not shadow, that touch the object where its own edge is faint (the
-        brightest object pixel within 2 px is below 6x the threshold: a dark, shaded side
-        barely off the background) join it, and their score is lifted over 0.5. Next to a
-        contrasted edge nothing grows, so blurred edges stay where they are."""
+    def _grow_faint(self, mask: np.ndarray, z: np.ndarray, score: np.ndarray, img: np.ndarray,
+                    bg: np.ndarray) -> np.ndarray:
+        """Hysteresis where the object is faint (a dark, shaded side barely off the background).
+
+        A pixel next to the object joins it when the colour difference to the background,
+        averaged over its neighbourhood *outside the object* (Gaussian weights, sigma 1 px;
+        the object's own pixels are left out, so its edge cannot spill outwards), exceeds
+        ``weak_threshold`` times that average's noise (measured on this frame's background
+        pixels, so that correlated noise counts), is not explained as shadow, and the
+        object's own edge is faint there (its brightest pixel within 2 px is below 6x
+        ``weak_threshold`` per-pixel noise units). A side whose colour differs from the
+        background by only a few noise levels per pixel thus stands clear of the noise;
+        next to a contrasted edge nothing grows, so blurred edges stay where they are.
+        Rings of one pixel are added at a time (at most 8), and their score is lifted over 0.5.
+        """
         wt = np.float32(self.weak_threshold)
+        g = cv2.getGaussianKernel(5, 1.0).astype(np.float32)
+        kern = g @ g.T
+        diff = cv2.subtract(img, bg)
+        # noise of the full-kernel average, per channel, on background away from the object
+        far = cv2.dilate(mask, self._kernel5, iterations=3) == 0
+        step = self._grids["fine"][0]
+        res = cv2.filter2D(diff, -1, kern)[::step, ::step][far[::step, ::step]]
+        if len(res) < 50:
+            return mask
+        _, noise_s = self._mad(res)
+        noise_s = np.maximum(noise_s, np.float32(0.25 / 255.0)).astype(np.float32)
         near = cv2.dilate(z * mask.astype(np.float32), self._kernel5)
         faint_edge = (near > 0) & (near < 6.0 * wt)
         grown = mask.copy()
-        for _ in range(6):  # grow a few pixels, one ring at a time
-            ring = cv2.dilate(grown, self._kernel3) & ~grown.astype(bool)
-            ring = ring.astype(bool) & (z > wt) & ~shadow & faint_edge
+        for _ in range(8):  # grow a few pixels, one ring at a time
+            ring = (cv2.dilate(grown, self._kernel3) > 0) & (grown == 0) & faint_edge
+            if not ring.any():
+                break
+            outside = (grown == 0).astype(np.float32)
+            wsum = cv2.filter2D(outside, -1, kern)
+            part = cv2.filter2D(cv2.multiply(diff, cv2.merge([outside] * 3)), -1, kern)
+            # outside-only sum (conservative next to the object: the missing weight counts as 0)
+            zs = np.sqrt(np.square(part / noise_s.reshape(1, 1, 3)).sum(-1))
+            mean = part / np.maximum(wsum, np.float32(1e-3))[..., None]
+            _, shadow_s = self._distance(np.ascontiguousarray(bg + mean), bg, noise_s)
+            ring &= (zs > wt) & ~shadow_s
             if not ring.any():
                 break
             grown[ring] = 1

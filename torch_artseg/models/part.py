@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
 from .._ops import rotate, sqnorm
 from ..geometry.deformations import bending_zone, check_bending_params, piecewise_bend, taper
-from ..geometry.primitives import superellipse, superquadric
+from ..geometry.primitives import signed_power, superellipse, superquadric
 from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
 from .fem import ContourFEM, GridFEM
 
@@ -44,6 +44,7 @@ __all__ = [
     "validate_params",
     "PartModel",
     "contour_u",
+    "contour_u_even",
     "cat_params",
 ]
 
@@ -278,6 +279,51 @@ def contour_u(n: int, *, dtype=torch.float64, device=None) -> Tensor:
     return torch.arange(n, dtype=dtype, device=device) * (2 * math.pi / n) - math.pi
 
 
+@torch.no_grad()
+def contour_u_even(shape: Shape, n: int, *, oversample: int = 8) -> Tensor:
+    """``(B, n)`` contour parameters spaced evenly in arc length along each superellipse.
+
+    Equal steps in ``u`` crowd a squarish superellipse's samples into its corners
+    and leave its sides almost empty (the first sample off the middle of a side
+    lies at ``y = a2 (2 pi / n)^eps``: 37 px for ``a2 = 120``, ``eps = 0.43``,
+    ``n = 96``), so a bent side would be drawn with long chords. The primitive is
+    traced here through its smooth radial form ``v -> (cos v, sin v) / ||.||_{2/eps}``,
+    the same curve, with ``u = atan2(S(v)^(1/eps), C(v)^(1/eps))``; ``oversample * n``
+    radial samples give the arc length, inverted by linear interpolation. The
+    parameters start at ``u = -pi`` and increase; they are constants (no autograd),
+    like :func:`contour_u`: the data forces use the nearest points, not the samples'
+    positions along the curve.
+
+    Args:
+        shape: :class:`Shape` of B 2D parts (``a0, a1, a2, eps`` each ``(B,)``).
+        n: number of parameters per part (>= 4).
+        oversample: radial samples per output parameter for the arc length (default 8).
+
+    Returns:
+        ``(B, n)`` parameters in ``[-pi, pi)``, radians.
+    """
+    if n < 4:
+        raise ValueError(f"n: expected >= 4, got {n}")
+    a0, a1, a2, eps = (t.detach() for t in (shape.a0, shape.a1, shape.a2, shape.eps))
+    dtype, device = a1.dtype, a1.device
+    M = oversample * n
+    v = torch.arange(M, dtype=dtype, device=device) * (2 * math.pi / M) - math.pi  # (M,)
+    inv = (1.0 / eps).unsqueeze(-1)  # (B, 1)
+    u_dense = torch.atan2(signed_power(torch.sin(v), inv), signed_power(torch.cos(v), inv))  # (B, M)
+    pts = superellipse(u_dense, a0, a1, a2, eps)  # (B, M, 2)
+    seg = sqnorm(torch.roll(pts, -1, 1) - pts).sqrt()  # (B, M)
+    cum = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, -1)], -1)  # (B, M + 1)
+    total = cum[:, -1:]
+    target = torch.arange(n, dtype=dtype, device=device) * (1.0 / n) * total  # (B, n)
+    k = torch.searchsorted(cum.contiguous(), target.contiguous(), right=True).clamp(1, M) - 1
+    c0, c1 = torch.gather(cum, 1, k), torch.gather(cum, 1, k + 1)
+    f = ((target - c0) / (c1 - c0).clamp_min(torch.finfo(dtype).tiny)).clamp(0.0, 1.0)
+    v_even = v[k] + f * (2 * math.pi / M)
+    u = torch.atan2(signed_power(torch.sin(v_even), inv), signed_power(torch.cos(v_even), inv))
+    # atan2 returns (-pi, pi]: the start (v = -pi) comes back as +pi
+    return torch.where(u >= math.pi, u - 2 * math.pi, u)
+
+
 def _central_difference(fn, u: Tensor, direction: Tensor, dim: int) -> Tensor:
     """Direction of ``d fn(u) / d u`` along ``direction`` by central differences.
 
@@ -395,12 +441,17 @@ class PartModel(nn.Module):
         """World points ``(B, N, d)`` at model coordinates ``u`` (see :func:`part_points`)."""
         return part_points(self.params, u, fem=self.fem)
 
-    def sample(self, n: int | tuple[int, int] = 128, *, with_normals: bool = True) -> SampledModel:
+    def sample(self, n: int | tuple[int, int] = 128, *, with_normals: bool = True,
+               even: bool = False) -> SampledModel:
         """Sample every model at shared model coordinates.
 
         Args:
             n: 2D: number of contour points (equally spaced in u); 3D: ``nu``
                 (``nv = 2 nu``) or ``(nu, nv)``.
+            with_normals: also compute the outward unit normals (default True).
+            even: 2D only: per-model parameters spaced evenly in arc length
+                (:func:`contour_u_even`; ``u`` is then ``(B, n)``) instead of in u
+                (default False).
 
         Returns:
             :class:`SampledModel` with points ``(B, N, d)``, outward unit
@@ -417,7 +468,7 @@ class PartModel(nn.Module):
         p = self.params
         dtype, device = self.translation.dtype, self.translation.device
         if self.dim == 2:
-            u = contour_u(int(n), dtype=dtype, device=device)
+            u = contour_u_even(p.shape, int(n)) if even else contour_u(int(n), dtype=dtype, device=device)
         else:
             u = _grid_uv(n, dtype, device)
         pts = self(u)

@@ -40,7 +40,7 @@ from ..fitting.fit import FitOptions, fit_model, init_from_moments
 from ..fitting.fuzzy import fuzzy_weights
 from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
 from ..geometry.rotations import matrix_to_angle, wrap_angle
-from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u,
+from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
@@ -55,7 +55,8 @@ class TrackerOptions:
     """Options of :class:`ArticulatedTracker` (relative to part size where it matters).
 
     thresholds: split criteria. min_age: frames a part is tracked before it may split;
-    baseline_frames: frames whose median rms is the part's baseline error. max_parts:
+    baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
+    baseline error (:meth:`Part.baseline`). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
@@ -118,8 +119,17 @@ class Part:
         return len(self.rms_history)
 
     def baseline(self, n: int) -> float:
-        h = self.rms_history[:n] if self.rms_history else [0.0]
-        return float(torch.tensor(h).median())
+        """The part's baseline error of fit: the lowest median rms over ``n`` consecutive
+        earlier frames (the current frame excluded). A straight part's first frames give
+        it; a new part, whose first frames after a split fit worse while it settles,
+        gets the error it reaches once settled."""
+        h = self.rms_history[:-1] if len(self.rms_history) > n else self.rms_history
+        if not h:
+            return 0.0
+        if len(h) <= n:
+            return float(torch.tensor(h).median())
+        w = torch.tensor(h).unfold(0, n, 1)
+        return float(w.median(-1).values.min())
 
 
 @dataclass
@@ -266,7 +276,7 @@ class ArticulatedTracker:
         N = points.shape[0]
         data = points.unsqueeze(0).expand(K, N, 2)
         model = PartModel.from_params(init, n_nodes=None)
-        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
+        u_s = contour_u_even(init.shape, o.n_samples)
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
                            robust_scale=o.robust_scale)
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
@@ -428,7 +438,7 @@ class ArticulatedTracker:
         if o.gate_prob is None or all(c is None for c in covs):
             return None
         K = len(covs)
-        u_s = contour_u(o.n_samples, dtype=points.dtype, device=points.device)
+        u_s = contour_u_even(init.shape, o.n_samples)
         with torch.no_grad():
             samples = part_points(init, u_s)
             corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples)
@@ -490,24 +500,38 @@ class ArticulatedTracker:
         if len(self.parts) + 1 > o.max_parts:
             return None
         with torch.no_grad():
-            sm = model.sample(o.n_samples, with_normals=False)
+            sm = model.sample(o.n_samples, with_normals=False, even=True)
             corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points)
         best = None
         for i, part in enumerate(self.parts):
             p = part.params
             hw = float(p.shape.a0[0] * p.shape.a1[0])
             hl = float(p.half_length()[0])
-            my = torch.gather(sm.model_y[i], 0, corr.index[i])
+            # undeformed major-axis coordinate at each datum's nearest point (between samples)
+            t_i = torch.remainder(corr.t[i], o.n_samples)
+            i0 = torch.floor(t_i).long().clamp_max(o.n_samples - 1)
+            f = t_i - i0.to(t_i.dtype)
+            my = torch.lerp(sm.model_y[i][i0], sm.model_y[i][torch.remainder(i0 + 1, o.n_samples)], f)
             # the corner at a known joint is not a new kink: ignore the data around it
             wi = weights[i].clone()
             reach = (o.thresholds.kink_window + o.overlap + 1.0) * hw
             for j in self.joints:
                 if part.id in (j.a, j.b):
-                    xj = self._joint_point(j, part.id)
-                    wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
+                    # both parts' copies of the joint: before the joint is established
+                    # they may disagree (a part sliding along its axis carries its copy)
+                    for pid in (j.a, j.b):
+                        xj = self._joint_point(j, pid)
+                        wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
             turning, ky = kink_strength(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
                                         half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi)
-            rep = evaluate_split(rms=part.rms_history[-1], baseline=part.baseline(o.baseline_frames),
+            # criterion 1 looks at the error of fit where the kink is as well: on a long
+            # part a kink raises the residuals of a few data, hardly the whole part's rms
+            rms = part.rms_history[-1]
+            if math.isfinite(ky):
+                near = (wi >= 0.5) & ((my - ky).abs() <= (o.thresholds.kink_window + 1.0) * hw)
+                if int(near.sum()) >= 4:
+                    rms = max(rms, float(corr.sq_dist[i][near].mean().sqrt()))
+            rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
                                  thresholds=o.thresholds)
             part.report = rep
