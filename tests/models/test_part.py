@@ -485,3 +485,38 @@ def test_normals_inside_forward_ad_level_fall_back_to_differences(dim):
         keep &= s.u[:, 0].abs() < 1.5
     assert int(keep.sum()) > 10
     torch.testing.assert_close(got[:, keep], ref[:, keep], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_contour_u_even_spaces_samples_evenly_in_arc_length(dtype):
+    from torch_artseg.models.part import Shape, contour_u_even
+    from torch_artseg.geometry.primitives import superellipse
+    one = torch.ones(3, dtype=dtype)
+    shape = Shape(one, torch.tensor([10.0, 20.0, 5.0], dtype=dtype), torch.tensor([120.0, 40.0, 5.0], dtype=dtype),
+                  None, torch.tensor([0.3, 1.0, 1.6], dtype=dtype))
+    n = 96
+    u = contour_u_even(shape, n)
+    assert u.shape == (3, n) and u.dtype == dtype
+    assert bool((u[:, 1:] > u[:, :-1]).all()) and bool((u >= -math.pi).all()) and bool((u < math.pi).all())
+    torch.testing.assert_close(u[:, 0], torch.full((3,), -math.pi, dtype=dtype))
+    pts = superellipse(u, shape.a0, shape.a1, shape.a2, shape.eps)
+    seg = (torch.roll(pts, -1, 1) - pts).norm(dim=-1)
+    spread = (seg.amax(-1) - seg.amin(-1)) / seg.mean(-1)
+    assert bool((spread < 0.1).all()), spread
+    # equal steps in u leave long chords on a squarish part: the point of the function
+    uu = torch_artseg.models.contour_u(n, dtype=dtype).expand(3, n)
+    seg_u = (torch.roll(superellipse(uu, shape.a0, shape.a1, shape.a2, shape.eps), -1, 1) - superellipse(
+        uu, shape.a0, shape.a1, shape.a2, shape.eps)).norm(dim=-1)
+    assert float(seg_u[0].max()) > 5 * float(seg[0].max())
+
+
+def test_sample_even_option():
+    from torch_artseg.models.part import contour_u_even
+    p = PartModel(2)
+    with torch.no_grad():
+        p.a1.fill_(0.2)
+        p.eps.fill_(0.4)
+    s = p.sample(64, even=True, with_normals=True)
+    assert s.u.shape == (2, 64) and s.points.shape == (2, 64, 2)
+    torch.testing.assert_close(s.u, contour_u_even(p.params.shape, 64))
+    torch.testing.assert_close(s.normals.norm(dim=-1), torch.ones(2, 64, dtype=s.points.dtype))

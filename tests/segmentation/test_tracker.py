@@ -66,3 +66,14 @@ def test_no_split_while_the_caller_reports_an_occluded_contour():
         pts = extract_contour(s.mask, score=s.score, spacing=1.5)
         tr.step(torch.from_numpy(pts), allow_split=False)
     assert len(tr.parts) == 1 and not tr.splits
+
+
+def test_part_baseline_is_the_settled_error():
+    from torch_artseg.segmentation.tracker import Part
+    p = Part(1, None, 0, None)
+    assert p.baseline(3) == 0.0
+    p.rms_history = [1.0, 1.2, 0.9]
+    assert p.baseline(3) == pytest.approx(1.0)  # fewer frames than the window: their median
+    # a new part fits badly while it settles, then well; the current frame never counts
+    p.rms_history = [3.0, 2.8, 2.9, 1.2, 1.1, 1.0, 1.3, 5.0]
+    assert p.baseline(3) == pytest.approx(1.1)

@@ -320,8 +320,10 @@ def contour_u_even(shape: Shape, n: int, *, oversample: int = 8) -> Tensor:
     f = ((target - c0) / (c1 - c0).clamp_min(torch.finfo(dtype).tiny)).clamp(0.0, 1.0)
     v_even = v[k] + f * (2 * math.pi / M)
     u = torch.atan2(signed_power(torch.sin(v_even), inv), signed_power(torch.cos(v_even), inv))
-    # atan2 returns (-pi, pi]: the start (v = -pi) comes back as +pi
-    return torch.where(u >= math.pi, u - 2 * math.pi, u)
+    # the start (v = -pi, the middle of the -x side) is u = -pi exactly; atan2's (-pi, pi]
+    # would return it as +pi
+    u[:, 0] = -math.pi
+    return u
 
 
 def _central_difference(fn, u: Tensor, direction: Tensor, dim: int) -> Tensor:
