@@ -77,3 +77,24 @@ def test_part_baseline_is_the_settled_error():
     # a new part fits badly while it settles, then well; the current frame never counts
     p.rms_history = [3.0, 2.8, 2.9, 1.2, 1.1, 1.0, 1.3, 5.0]
     assert p.baseline(3) == pytest.approx(1.1)
+
+
+def test_measure_free_end_moves_a_new_part_end_to_its_data():
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    d = torch.float64
+    # contour of a straight bar along y in [-60, 60], half-width 8, centred at the origin
+    ys = torch.linspace(-60.0, 60.0, 121, dtype=d)
+    xs = torch.linspace(-8.0, 8.0, 17, dtype=d)
+    pts = torch.cat([torch.stack([torch.full_like(ys, 8.0), ys], -1), torch.stack([torch.full_like(ys, -8.0), ys], -1),
+                     torch.stack([xs, torch.full_like(xs, 60.0)], -1), torch.stack([xs, torch.full_like(xs, -60.0)], -1)])
+    one = torch.ones(1, dtype=d)
+    # a new part covering y in [-20, 60] whose kink end is at y = 60: its free end must reach -60
+    child = PartParams(Pose(torch.tensor([[0.0, 20.0]], dtype=d), torch.zeros(1, dtype=d)),
+                       Shape(one, 8.0 * one, 40.0 * one, None, 0.5 * one),
+                       GlobalDeformation(0 * one, 0 * one, -14.0 * one, 14.0 * one), None)
+    out = ArticulatedTracker._measure_free_end(child, pts, -1, torch.tensor([0.0, 60.0], dtype=d))
+    assert float(out.half_length()[0]) == pytest.approx(60.0, abs=1e-6)
+    torch.testing.assert_close(out.pose.translation, torch.zeros(1, 2, dtype=d), atol=1e-6, rtol=0)
+    # too few data on the free side: unchanged
+    same = ArticulatedTracker._measure_free_end(child, pts[pts[:, 1] > 30], -1, torch.tensor([0.0, 60.0], dtype=d))
+    assert same is child

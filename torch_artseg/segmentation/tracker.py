@@ -55,6 +55,9 @@ class TrackerOptions:
     """Options of :class:`ArticulatedTracker` (relative to part size where it matters).
 
     thresholds: split criteria. min_age: frames a part is tracked before it may split;
+    kink_frames: 2 (default) requires the kink in the previous frame too, within 1.5
+    half-widths of where it is now (1: a single frame suffices); measure_free_ends: at a
+    split, move each new part's free end to where its data end (default False);
     baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
     baseline error (:meth:`Part.baseline`). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
@@ -74,6 +77,8 @@ class TrackerOptions:
 
     thresholds: SplitThresholds = SplitThresholds()
     min_age: int = 3
+    kink_frames: int = 2
+    measure_free_ends: bool = False
     baseline_frames: int = 3
     max_parts: int = 6
     rounds: int = 1
@@ -534,10 +539,14 @@ class ArticulatedTracker:
             rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
                                  thresholds=o.thresholds)
-            part.report = rep
+            prev, part.report = part.report, rep
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
                 continue
-            if rep.split and (best is None or rep.turning > best[1].turning):
+            # a joint's kink persists: the previous frame saw it at the same place (a
+            # single frame's kink on a thin part can be contour noise)
+            persistent = (o.kink_frames <= 1 or (prev is not None and prev.kink and math.isfinite(prev.kink_y)
+                                                 and abs(prev.kink_y - rep.kink_y) <= 1.5 * hw))
+            if rep.split and persistent and (best is None or rep.turning > best[1].turning):
                 best = (i, rep)
         if best is None:
             return None
@@ -579,6 +588,12 @@ class ArticulatedTracker:
                 GlobalDeformation(torch.zeros(1, dtype=dtype, device=dev), torch.zeros(1, dtype=dtype, device=dev),
                                   -0.35 * half1, 0.35 * half1), None))
         children = [self._measure_width(ch, points) for ch in children]
+        # the free end of each new part where its data end (the parent's length along a
+        # bent or offset chain need not split into the two links' lengths)
+        if o.measure_free_ends:
+            ends = {(j.side_a if j.a == part.id else j.side_b) for j in self.joints if part.id in (j.a, j.b)}
+            children = [children[0] if -1 in ends else self._measure_free_end(children[0], points, -1, knot),
+                        children[1] if 1 in ends else self._measure_free_end(children[1], points, 1, knot)]
         ida, idb = self._next_part, self._next_part + 1
         self._next_part += 2
         pa = Part(ida, part.id, t, children[0])
@@ -638,6 +653,33 @@ class ArticulatedTracker:
             return p
         w = q[side, 0].abs().median().clamp(0.5 * hw, 1.5 * hw)
         return p._replace(shape=p.shape._replace(a1=(w / p.shape.a0[0]).reshape(1)))
+
+    @staticmethod
+    def _measure_free_end(p: PartParams, points: Tensor, side: int, knot: Tensor) -> PartParams:
+        """Move a new part's free end (model ``y`` of sign ``side``) to where its data end:
+        the farthest datum along its axis within its width band, on its side of the kink
+        (at least a half-width away from it); the end at the kink stays."""
+        R, c = _frame_of(p)
+        q = (points - c[0]) @ R[0]
+        hl, hw = float(p.half_length()[0]), float(p.shape.a0[0] * p.shape.a1[0])
+        yk = float(((knot - c[0]) @ R[0])[1])
+        band = (q[:, 0].abs() < 1.5 * hw) & (side * (q[:, 1] - yk) > hw)
+        if int(band.sum()) < 8:
+            return p
+        y_free = float((side * q[band, 1]).max()) * side
+        y_fixed = -side * hl
+        half = 0.5 * abs(y_free - y_fixed)
+        if half < 2.0 * hw:
+            return p
+        mid = 0.5 * (y_free + y_fixed)
+        centre = c[0] + R[0][:, 1] * mid
+        b = half * 0.35
+        dtype, dev = centre.dtype, centre.device
+        half_t = torch.as_tensor([half], dtype=dtype, device=dev)
+        return p._replace(pose=p.pose._replace(translation=centre.reshape(1, 2)),
+                          shape=p.shape._replace(a2=half_t / p.shape.a0),
+                          deformation=p.deformation._replace(b1=-b * torch.ones_like(half_t),
+                                                             b2=b * torch.ones_like(half_t)))
 
     # ------------------------------------------------------------------ joints
     def part(self, pid: int) -> Part:
