@@ -150,6 +150,7 @@ class Joint:
     established_frame: int | None = None
     state: GaussianState | None = None
     frames: list = field(default_factory=list)  # (R_a, c_a, R_b, c_b) per frame since creation
+    seen: list = field(default_factory=list)  # per frame: neither part was coasting
     residual: float = float("nan")
     side_a: int = 1  # which end zone of part a holds the joint (+1 relocation, -1 fixed)
     side_b: int = -1
@@ -373,7 +374,8 @@ class ArticulatedTracker:
         Args:
             points: ``(N, 2)`` ordered closed contour of the object (pixels), N >= 16.
             allow_split: False when the caller knows the contour is cut by an occluder
-                (its corners are not the object's kinks): no part is split in this frame.
+                (its corners are not the object's kinks): no part is split in this frame, and
+                its part poses neither establish a joint nor enter a joint's solution.
 
         Returns:
             :class:`FrameState`.
@@ -402,7 +404,7 @@ class ArticulatedTracker:
             ids = [p.id for p in self.parts]
             model, weights, rms = self._fit(points, init, ids)
             self._store(model, rms, record=False)
-        self._update_joints(t)
+        self._update_joints(t, occluded=not allow_split)
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
@@ -698,17 +700,41 @@ class ArticulatedTracker:
         """World position ``(d,)``: midpoint of the joint's point on each part."""
         return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
 
-    def _update_joints(self, t: int) -> None:
+    @staticmethod
+    def _robust_joint(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, seen: list, hw: float):
+        """Seed eq. (8) over the joint's frames, robustly: frames where a part coasted are
+        left out and frames that disagree with the rest (a part badly fitted while it
+        settled after a split, or half hidden) are down-weighted (Cauchy, three
+        reweighting rounds, scale from the median frame residual, at least 0.25 half-widths:
+        only frames far off the rest lose weight).
+        Returns the solution and the weighted rms residual."""
+        w0 = torch.tensor(seen, dtype=c0.dtype, device=c0.device)
+        if float(w0.sum()) < 3:
+            w0 = torch.ones_like(w0)
+        w = w0.clone()
+        for _ in range(3):
+            sol = solve_joint(R0, c0, R1, c1, weights=w)
+            r = (R0 @ sol.p0 - R1 @ sol.p1 - (c1 - c0)).norm(dim=-1)  # (T,)
+            scale = max(1.4826 * float(r[w0 > 0].median()), 0.25 * hw)
+            w = w0 / (1.0 + (r / (2.5 * scale)).square())
+        res = float(torch.sqrt((w * r.square()).sum() / w.sum().clamp_min(1e-12)))
+        return sol, res
+
+    def _update_joints(self, t: int, *, occluded: bool = False) -> None:
+        """Record the joints' part frames, establish joints, refine established ones.
+        ``occluded``: the caller knows this frame's contour is cut by an occluder: its
+        frames are left out of the joint's solution and no joint is established on it."""
         o = self.options
         for j in self.joints:
             pa, pb = self.part(j.a), self.part(j.b)
             Ra, ca = _frame_of(pa.params, j.side_a)
             Rb, cb = _frame_of(pb.params, j.side_b)
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
+            j.seen.append(not (pa.coasting or pb.coasting or occluded))
             hw = float(torch.minimum(pa.params.shape.a0 * pa.params.shape.a1,
                                      pb.params.shape.a0 * pb.params.shape.a1)[0])
             if not j.established:
-                if len(j.frames) < 3:
+                if len(j.frames) < 3 or occluded:
                     continue
                 R0 = torch.stack([f[0] for f in j.frames])
                 c0 = torch.stack([f[1] for f in j.frames])
@@ -718,8 +744,7 @@ class ArticulatedTracker:
                 spread = float(wrap_angle(rel - rel[0]).abs().max())
                 if spread < o.joint_min_rotation:
                     continue
-                sol = solve_joint(R0, c0, R1, c1)
-                j.residual = float(sol.residual)
+                sol, j.residual = self._robust_joint(R0, c0, R1, c1, j.seen, hw)
                 if j.residual > o.joint_max_residual * hw:
                     continue
                 j.p_a, j.p_b = sol.p0, sol.p1
@@ -729,6 +754,8 @@ class ArticulatedTracker:
                 j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
                 j.established_frame = t
             else:
+                if pa.coasting or pb.coasting:
+                    continue  # a coasting part's pose is a prediction, not a measurement
                 if j.state is None:
                     sigma2 = (o.joint_noise * hw) ** 2
                     j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
