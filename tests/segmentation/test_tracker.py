@@ -98,3 +98,33 @@ def test_measure_free_end_moves_a_new_part_end_to_its_data():
     # too few data on the free side: unchanged
     same = ArticulatedTracker._measure_free_end(child, pts[pts[:, 1] > 30], -1, torch.tensor([0.0, 60.0], dtype=d))
     assert same is child
+
+
+def test_robust_joint_ignores_a_bad_frame_and_unseen_frames():
+    from torch_artseg.geometry.rotations import angle_to_matrix
+    d = torch.float64
+    T = 12
+    ang = torch.linspace(0.0, 0.8, T, dtype=d)
+    R0 = torch.eye(2, dtype=d).expand(T, 2, 2)
+    c0 = torch.zeros(T, 2, dtype=d)
+    joint = torch.tensor([30.0, 5.0], dtype=d)  # world, part 0 is fixed: p0 = joint
+    p1 = torch.tensor([0.0, -25.0], dtype=d)
+    R1 = angle_to_matrix(ang)
+    c1 = joint - (R1 @ p1)
+    c1_bad = c1.clone()
+    c1_bad[5] += torch.tensor([15.0, -10.0], dtype=d)  # a badly fitted frame
+    sol, res = ArticulatedTracker._robust_joint(R0, c0, R1, c1_bad, [True] * T, 10.0)
+    assert float((sol.p0 - joint).norm()) < 0.5 and res < 0.25 * 10.0  # within the establishing bound
+    plain = torch_artseg_solve(R0, c0, R1, c1_bad)
+    assert float((plain.p0 - joint).norm()) > float((sol.p0 - joint).norm())
+    # the same frame flagged as unseen (a coasting part) is left out exactly
+    seen = [True] * T
+    seen[5] = False
+    sol2, res2 = ArticulatedTracker._robust_joint(R0, c0, R1, c1_bad, seen, 10.0)
+    torch.testing.assert_close(sol2.p0, joint, atol=1e-6, rtol=0)
+    assert res2 < 1e-6
+
+
+def torch_artseg_solve(*args):
+    from torch_artseg.segmentation.joints import solve_joint
+    return solve_joint(*args)
