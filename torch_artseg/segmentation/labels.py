@@ -77,14 +77,17 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     p = np.stack([xs, ys], -1).astype(np.float64)
     best = np.full(len(p), np.inf)
     lab = np.zeros(len(p), dtype=np.uint8)
+    px, py = p[:, 0], p[:, 1]
     for s in segments:
         v = s.vertices()
-        dist = np.full(len(p), np.inf)
+        dist2 = np.full(len(p), np.inf)
         for a, b in zip(v[:-1], v[1:]):
-            ab = b - a
-            t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-            dist = np.minimum(dist, np.linalg.norm(p - (a + t[:, None] * ab), axis=-1))
-        d = (dist - float(s.half_width)) / max(float(s.half_width), 1e-12)  # in half-widths
+            abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
+            qx, qy = px - float(a[0]), py - float(a[1])
+            t = np.clip((qx * abx + qy * aby) * (1.0 / max(abx * abx + aby * aby, 1e-12)), 0.0, 1.0)
+            dx, dy = qx - t * abx, qy - t * aby
+            np.minimum(dist2, dx * dx + dy * dy, out=dist2)
+        d = (np.sqrt(dist2) - float(s.half_width)) / max(float(s.half_width), 1e-12)  # in half-widths
         better = d < best
         best[better] = d[better]
         lab[better] = int(s.part)
