@@ -499,16 +499,34 @@ class Segmenter:
         next to a contrasted edge nothing grows, so blurred edges stay where they are.
         Rings of one pixel are added at a time (at most 8), and their score is lifted over 0.5.
         """
+        # work in the object's bounding box (with room to grow and background around it)
+        h, w = mask.shape
+        bx, by, bw, bh = cv2.boundingRect(mask)
+        m = 16
+        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return mask
+        box = (slice(y0, y1), slice(x0, x1))
+        grown_box = self._grow_faint_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(z[box]),
+                                         np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box]))
+        if grown_box is None:
+            return mask
+        grown = mask.copy()
+        grown[box] = grown_box
+        added = (grown > 0) & (mask == 0)
+        np.putmask(score, added, np.maximum(score, np.float32(0.55)))
+        return grown
+
+    def _grow_faint_box(self, mask: np.ndarray, z: np.ndarray, img: np.ndarray, bg: np.ndarray):
         wt = np.float32(self.weak_threshold)
         g = cv2.getGaussianKernel(5, 1.0).astype(np.float32)
         kern = g @ g.T
         diff = cv2.subtract(img, bg)
         # noise of the full-kernel average, per channel, on background away from the object
         far = cv2.dilate(mask, self._kernel5, iterations=3) == 0
-        step = self._grids["fine"][0]
-        res = cv2.filter2D(diff, -1, kern)[::step, ::step][far[::step, ::step]]
+        res = cv2.filter2D(diff, -1, kern)[far]
         if len(res) < 50:
-            return mask
+            return None
         _, noise_s = self._mad(res)
         noise_s = np.maximum(noise_s, np.float32(0.25 / 255.0)).astype(np.float32)
         near = cv2.dilate(z * mask.astype(np.float32), self._kernel5)
@@ -531,8 +549,6 @@ class Segmenter:
             grown[ring] = 1
             near = cv2.dilate(z * grown.astype(np.float32), self._kernel5)
             faint_edge = (near > 0) & (near < 6.0 * wt)
-        added = (grown > 0) & (mask == 0)
-        np.putmask(score, added, np.maximum(score, np.float32(0.55)))
         return grown
 
     def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
