@@ -306,7 +306,7 @@ class ArticulatedTracker:
             fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
         with torch.no_grad():
             samples = model(u_s)
-            corr = closest_points(data, samples)
+            corr = closest_points(data, samples, search="vertex")
             if K > 1:
                 weights = self._assign(points, model, ids, u_s)
             if accept is not None:
@@ -359,7 +359,7 @@ class ArticulatedTracker:
             if not bool(orphan.any()):
                 continue
             if corr is None:
-                corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), model(u_s))
+                corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), model(u_s), search="vertex")
             pair = torch.stack([corr.sq_dist[ia], corr.sq_dist[ib]], -1)[orphan]
             fw = fuzzy_weights(pair, fuzzifier=o.fuzzifier)
             weights[:, orphan] = 0.0
@@ -448,7 +448,7 @@ class ArticulatedTracker:
         u_s = contour_u_even(init.shape, o.n_samples)
         with torch.no_grad():
             samples = part_points(init, u_s)
-            corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples)
+            corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples, search="vertex")
         thr = float(chi2_quantile(o.gate_prob, 1, dtype=points.dtype))
         accept = torch.ones(K, points.shape[0], dtype=torch.bool, device=points.device)
         for k, P in enumerate(covs):
@@ -508,7 +508,7 @@ class ArticulatedTracker:
             return None
         with torch.no_grad():
             sm = model.sample(o.n_samples, with_normals=False, even=True)
-            corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points)
+            corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points, search="vertex")
         best = None
         for i, part in enumerate(self.parts):
             p = part.params
