@@ -290,3 +290,24 @@ def test_errors():
         opt.step(None)
     with pytest.raises(TypeError, match="Tensor"):
         opt.step(lambda: 1.0)
+
+
+def test_an_item_that_cannot_decrease_is_stalled_not_converged():
+    # item 0: a quadratic; item 1: its force points uphill (a wrong gradient), so every
+    # step is rejected until dt reaches dt_min
+    q = torch.tensor([[3.0], [3.0]], dtype=torch.float64, requires_grad=True)
+    opt = PhysicsOptimizer([q], dt=1.0, dt_min=1e-6)
+
+    def closure():
+        opt.zero_grad()
+        e = (q.square()).sum(-1)
+        (e[0] - e[1]).backward()
+        return e.detach()
+
+    for _ in range(60):
+        opt.step(closure)
+        if bool(opt.converged.all()):
+            break
+    assert bool(opt.converged.all())
+    assert opt.stalled.tolist() == [False, True]
+    assert abs(float(q[0, 0].detach())) < 1e-3 and float(q[1, 0].detach()) == 3.0

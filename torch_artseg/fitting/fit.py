@@ -62,7 +62,9 @@ class FitResult(NamedTuple):
     model: the fitted :class:`PartModel` (B items); params: detached
     :class:`PartParams`; rms: ``(B,)`` root-mean-square distance of the data
     to the model (data units); iterations: ``(B,)`` accepted+rejected Euler
-    steps taken while the item was active; converged: ``(B,)`` bool; energy:
+    steps taken while the item was active; converged: ``(B,)`` bool, True where the
+    preconditioned energy decrement fell below the tolerance (False for items stopped by
+    ``max_iter`` or whose step shrank to the optimizer's ``dt_min``); energy:
     ``(B,)`` final total energy; history: :class:`FitHistory` or None.
     """
 
@@ -509,7 +511,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                 hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
             if bool(opt.converged.all()):
                 break
-        converged = opt.converged.clone()
+        converged = opt.converged & ~opt.stalled  # stopped at dt_min is not converged
     for p in model.parameters():
         p.requires_grad_(True)
     with torch.no_grad():

@@ -91,6 +91,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         self._energy: Tensor | None = None
         self.dt: Tensor | None = None
         self.converged: Tensor | None = None
+        self.stalled: Tensor | None = None  # (B,) stopped at dt_min without a decrease
         self._quiet: Tensor | None = None
         self.accepted: Tensor | None = None
 
@@ -144,6 +145,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         kw = dict(dtype=energy.dtype, device=energy.device)
         self.dt = torch.full((B,), self.dt0, **kw)
         self.converged = torch.zeros(B, dtype=torch.bool, device=energy.device)
+        self.stalled = torch.zeros(B, dtype=torch.bool, device=energy.device)
         self._quiet = torch.zeros(B, dtype=torch.long, device=energy.device)
         self.accepted = torch.ones(B, dtype=torch.bool, device=energy.device)
 
@@ -199,6 +201,9 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             self._quiet = torch.where((self.accepted & rel) | flat, self._quiet + 1,
                                       torch.where(self.accepted, torch.zeros_like(self._quiet), self._quiet))
             stuck = active & ~ok & (self.dt <= self.dt_min * 1.000001) if self.adaptive else torch.zeros_like(ok)
+            # an item whose step shrank to dt_min without a decrease stops too, but is
+            # reported in ``stalled`` rather than as converged by the decrement test
+            self.stalled = self.stalled | (stuck & ~self.converged)
             self.converged = self.converged | (self._quiet >= self.patience) | stuck
             self._energy = e_new
         return e_new
