@@ -7,9 +7,12 @@
 
 ``fit`` runs active part decomposition on a folder of frames or a video and writes the
 results folder of DESIGN.md section 6 (``summary.json``, ``parts.csv``, ``joints.csv``,
-``labels/``, ``overlay/``). ``demo`` renders a built-in synthetic sequence into
-``DIR/frames``, runs the same pipeline into ``DIR``, plots the parameters over time into
-``DIR/parameters.png`` and compares the result with the ground truth.
+``labels/``, ``overlay/``). A folder of 3D point clouds (``.npy`` / ``.ply`` frames and
+no images) runs the 3D pipeline (:mod:`torch_artseg.pipeline3d`) instead: 3D joints
+(``joints.csv`` with a ``z`` column) and per-point labels (``labels/NNNN.npy``).
+``demo`` renders a built-in synthetic sequence into ``DIR/frames``, runs the same
+pipeline into ``DIR``, plots the parameters over time into ``DIR/parameters.png`` and
+compares the result with the ground truth.
 
 Exit codes: 0 success; 2 bad input or usage (the message is printed as
 ``artseg: error: ...``, never a traceback), also after an interrupt; 1 an unexpected
@@ -104,7 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "overlay/).",
     )
     fit.add_argument("input", metavar="FRAMES_OR_VIDEO",
-                     help="a folder of frames (PNG/JPG..., sorted by name) or a video file")
+                     help="a folder of frames (PNG/JPG..., sorted by name), a video file, or a "
+                          "folder of 3D point clouds (.npy (N, 3) arrays or .ply files, sorted by name)")
     fit.add_argument("--out", "-o", required=True, metavar="DIR", help="results folder")
     fit.add_argument("--masks", metavar="DIR", default=None,
                      help="folder of silhouette masks, one per frame (nonzero = object); "
@@ -188,9 +192,86 @@ def _print_summary(result, out: Path) -> None:
 # ----------------------------------------------------------------------------- commands
 
 
+def _is_point_cloud_input(path: str) -> bool:
+    from .io import list_image_files
+    from .io.pointclouds import is_pointcloud_folder
+
+    p = Path(path)
+    if not is_pointcloud_folder(p):
+        return False
+    try:
+        return not list_image_files(p)
+    except OSError:
+        return False
+
+
+def _options3d(args):
+    from .segmentation.tracker3d import Tracker3DOptions
+
+    changes = {}
+    if args.max_parts is not None:
+        changes["max_parts"] = args.max_parts
+    if args.iterations is not None:
+        changes["iterations"] = args.iterations
+    if args.samples is not None:
+        if args.samples < 8:
+            raise _UsageError(f"--samples: expected at least 8 points, got {args.samples}")
+        changes["n_samples"] = (max(4, args.samples // 5), args.samples)
+    return dataclasses.replace(Tracker3DOptions(), **changes)
+
+
+def _print_summary3d(result, out: Path) -> None:
+    s = result.summary
+    print(f"{PROG}: fitted {s['frames']} point clouds in {result.seconds:.1f} s "
+          f"({result.frames_per_second:.2f} frames/s)")
+    ids = ", ".join(str(p["id"]) for p in s["parts"])
+    print(f"  parts: {len(s['parts'])}" + (f" (ids {ids})" if ids else ""))
+    if s["splits"]:
+        for sp in s["splits"]:
+            print(f"  split: frame {sp['frame']}: part {sp['part']} -> parts {sp['into'][0]}, {sp['into'][1]}")
+    else:
+        print("  splits: none")
+    if s["joints"]:
+        for j in s["joints"]:
+            a, b = j["parts"]
+            xyz = j.get("position")
+            pos = "n/a" if not xyz or any(v is None for v in xyz) else "({:.3g}, {:.3g}, {:.3g})".format(*xyz)
+            print(f"  joint {j['id']}: parts {a}-{b}, established at frame {j['established_frame']}, "
+                  f"last position {pos}")
+    else:
+        print("  joints: none established")
+    print(f"  results: {out}/ (summary.json, parts.csv, joints.csv, labels/*.npy, overlay/)")
+
+
+def _cmd_fit3d(args) -> int:
+    from tqdm import tqdm
+
+    from .io.pointclouds import open_point_clouds
+    from .pipeline3d import run_point_cloud_sequence
+
+    if args.masks is not None:
+        raise _UsageError("--masks: silhouette masks apply to image frames, not to point clouds")
+    if args.spacing is not None:
+        raise _UsageError("--spacing: the contour spacing applies to image frames, not to point clouds")
+    clouds = open_point_clouds(args.input)
+    options = _options3d(args)
+    out = Path(args.out)
+    bar = tqdm(total=len(clouds), unit="frame", desc=PROG, file=sys.stderr,
+               disable=args.quiet, leave=False, dynamic_ncols=True)
+    try:
+        result = run_point_cloud_sequence(clouds, out, options=options, progress=lambda i, n: bar.update(1))
+    finally:
+        bar.close()
+    if not args.quiet:
+        _print_summary3d(result, out)
+    return 0
+
+
 def _cmd_fit(args) -> int:
     from .io import open_frames, open_masks
 
+    if _is_point_cloud_input(args.input):
+        return _cmd_fit3d(args)
     frames = open_frames(args.input)
     masks = None
     if args.masks is not None:

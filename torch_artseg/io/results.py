@@ -6,6 +6,7 @@ Layout written by :class:`ResultsWriter`::
     DIR/parts.csv           frame,part,<pose/shape/bending/rms columns>  one row per frame per live part
     DIR/joints.csv          frame,joint,part_a,part_b,x,y[,z]            one row per frame per established joint
     DIR/labels/NNNN.png     uint8 label image: 0 = background, else the part id
+                            (point clouds: labels/NNNN.npy, uint8 (N,) per-point part ids)
     DIR/overlay/NNNN.png    the frame with the fitted models and joints drawn (RGB)
 
 ``NNNN`` is the frame index from 0, zero-padded to 4 digits (more digits past 9999).
@@ -193,11 +194,13 @@ def _is_real(v: Any) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
 
 
-def validate_summary(summary: Mapping[str, Any], *, image_size: tuple[int, int] | None = None) -> None:
+def validate_summary(summary: Mapping[str, Any], *, image_size: tuple[int, int] | None = None,
+                     allow_null_image_size: bool = False) -> None:
     """Check a summary against the results contract (DESIGN.md section 6).
 
     Required keys: ``version`` (== :data:`SUMMARY_VERSION`), ``frames`` (int >= 0),
-    ``image_size`` ``[W, H]`` (positive ints; equal to ``image_size`` if given),
+    ``image_size`` ``[W, H]`` (positive ints; equal to ``image_size`` if given; ``None``
+    is accepted only with ``allow_null_image_size=True``, for point-cloud inputs),
     ``parts`` ``[{"id": int > 0, "parent": int > 0 | None, "created_frame": int >= 0}]``
     (unique ids), ``splits`` ``[{"frame": int >= 0, "part": int > 0, "into": [int > 0,
     int > 0]}]``, ``joints`` ``[{"id": int > 0, "parts": [int > 0, int > 0],
@@ -239,9 +242,11 @@ def validate_summary(summary: Mapping[str, Any], *, image_size: tuple[int, int] 
         raise ValueError(f"summary: 'version' must be {SUMMARY_VERSION}, got {version!r}")
     int_at(need(summary, "frames", "the top level"), "'frames'", 0)
     size = need(summary, "image_size", "the top level")
-    if not isinstance(size, (list, tuple)) or len(size) != 2 or not all(_is_int(s) and s > 0 for s in size):
+    if size is None and allow_null_image_size:
+        pass
+    elif not isinstance(size, (list, tuple)) or len(size) != 2 or not all(_is_int(s) and s > 0 for s in size):
         raise ValueError(f"summary: 'image_size' must be [W, H] with positive ints, got {size!r}")
-    if image_size is not None and tuple(int(s) for s in size) != tuple(int(s) for s in image_size):
+    elif image_size is not None and tuple(int(s) for s in size) != tuple(int(s) for s in image_size):
         raise ValueError(
             f"summary: 'image_size' {list(size)} differs from the frames' size {list(image_size)}"
         )
@@ -293,17 +298,21 @@ class ResultsWriter:
 
     Args:
         out_dir: the results folder ``DIR``; created with ``labels/`` and ``overlay/``.
-        image_size: ``(W, H)`` of the frames; labels and overlays must have it.
+        image_size: ``(W, H)`` of the frames; labels and overlays must have it. ``None``
+            (only with ``labels_format="npy"``): no images (point-cloud input); the
+            summary's ``image_size`` may then be null and overlays may have any size.
         joint_dim: 2 (``joints.csv`` columns ``frame,joint,part_a,part_b,x,y``) or 3
             (an extra ``z`` column).
         part_columns: optional column names of ``parts.csv``; by default the keys of the
             first row passed to :meth:`add_part_rows`. Either way ``frame`` and ``part``
             come first, the other columns keep their order.
         clean: remove outputs of an earlier run in ``DIR`` (only files this writer would
-            write: ``summary.json``, ``parts.csv``, ``joints.csv``, ``labels/NNNN.png``,
-            ``overlay/NNNN.png`` and stale temporary files). Default True, so that the
-            folder describes one run.
+            write: ``summary.json``, ``parts.csv``, ``joints.csv``, ``labels/NNNN.png``
+            and ``labels/NNNN.npy``, ``overlay/NNNN.png`` and stale temporary files).
+            Default True, so that the folder describes one run.
         fsync: flush each file to disk before renaming it (default False).
+        labels_format: ``"png"`` (default: ``labels/NNNN.png`` label images) or ``"npy"``
+            (``labels/NNNN.npy``: uint8 ``(N,)`` per-point part ids of a point cloud).
 
     ``parts.csv`` and ``joints.csv`` exist (header only) from the start and are
     rewritten atomically by each :meth:`add_part_rows` / :meth:`add_joint_rows` call.
@@ -316,13 +325,19 @@ class ResultsWriter:
         self,
         out_dir: str | os.PathLike,
         *,
-        image_size: tuple[int, int],
+        image_size: tuple[int, int] | None,
         joint_dim: int = 2,
         part_columns: Sequence[str] | None = None,
         clean: bool = True,
         fsync: bool = False,
+        labels_format: str = "png",
     ) -> None:
-        if (
+        if labels_format not in ("png", "npy"):
+            raise ValueError(f"labels_format: expected 'png' or 'npy', got {labels_format!r}")
+        self.labels_format = labels_format
+        if image_size is None and labels_format != "npy":
+            raise ValueError("image_size: expected (W, H) with positive ints (None only with labels_format='npy')")
+        if image_size is not None and (
             not isinstance(image_size, (tuple, list))
             or len(image_size) != 2
             or not all(_is_int(s) and s > 0 for s in image_size)
@@ -331,7 +346,7 @@ class ResultsWriter:
         if joint_dim not in (2, 3):
             raise ValueError(f"joint_dim: expected 2 or 3, got {joint_dim!r}")
         self.out_dir = Path(out_dir)
-        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.joint_dim = joint_dim
         self.fsync = bool(fsync)
         if self.out_dir.exists() and not self.out_dir.is_dir():
@@ -371,6 +386,8 @@ class ResultsWriter:
         return f"{int(index):04d}.png"
 
     def label_path(self, index: int) -> Path:
+        if self.labels_format == "npy":
+            return self.labels_dir / f"{int(index):04d}.npy"
         return self.labels_dir / self.frame_name(index)
 
     def overlay_path(self, index: int) -> Path:
@@ -378,9 +395,11 @@ class ResultsWriter:
 
     def _clean(self) -> None:
         frame_re = re.compile(r"^\d{4,}\.png$")
+        npy_re = re.compile(r"^\d{4,}\.npy$")
         for d in (self.labels_dir, self.overlay_dir):
             for p in d.iterdir():
-                if p.is_file() and (frame_re.match(p.name) or p.name.startswith(_TMP_PREFIX)):
+                if p.is_file() and (frame_re.match(p.name) or p.name.startswith(_TMP_PREFIX)
+                                    or (d == self.labels_dir and npy_re.match(p.name))):
                     p.unlink()
         for p in self.out_dir.iterdir():
             if p.is_file() and (
@@ -389,16 +408,21 @@ class ResultsWriter:
                 p.unlink()
 
     # -- frames
-    def write_frame(self, index: int, *, labels: np.ndarray, overlay: np.ndarray) -> None:
-        """Write ``labels/NNNN.png`` and ``overlay/NNNN.png`` for frame ``index``.
+    def write_frame(self, index: int, *, labels: np.ndarray, overlay: np.ndarray | None) -> None:
+        """Write ``labels/NNNN.png`` (or ``.npy``) and ``overlay/NNNN.png`` for frame ``index``.
 
         Args:
             index: frame index (int >= 0).
-            labels: ``uint8 (H, W)``: 0 = background, else the part id.
-            overlay: ``uint8 (H, W, 3)`` RGB.
+            labels: ``uint8 (H, W)``: 0 = background, else the part id; with
+                ``labels_format="npy"``: ``uint8 (N,)``, the part id of each point.
+            overlay: ``uint8 (H, W, 3)`` RGB (any size when ``image_size`` is None);
+                None writes no overlay (only with ``labels_format="npy"``).
         """
         if not _is_int(index) or index < 0:
             raise ValueError(f"index: expected an int >= 0, got {index!r}")
+        if self.labels_format == "npy":
+            self._write_point_frame(int(index), labels, overlay)
+            return
         w, h = self.image_size
         labels = np.asarray(labels)
         overlay = np.asarray(overlay)
@@ -413,6 +437,28 @@ class ResultsWriter:
         write_png(self.label_path(index), labels, fsync=self.fsync)
         write_png(self.overlay_path(index), overlay, fsync=self.fsync)
         self.frames_written.add(int(index))
+
+    def _write_point_frame(self, index: int, labels: np.ndarray, overlay: np.ndarray | None) -> None:
+        labels = np.asarray(labels)
+        if labels.dtype != np.uint8:
+            raise TypeError(f"labels: expected dtype uint8, got {labels.dtype}")
+        if labels.ndim != 1:
+            raise ValueError(f"labels: expected shape (N,) (one id per point), got {labels.shape}")
+        if overlay is not None:
+            overlay = np.asarray(overlay)
+            if overlay.dtype != np.uint8:
+                raise TypeError(f"overlay: expected dtype uint8, got {overlay.dtype}")
+            if overlay.ndim != 3 or overlay.shape[2] != 3:
+                raise ValueError(f"overlay: expected shape (H, W, 3), got {overlay.shape}")
+            if self.image_size is not None and overlay.shape[:2] != (self.image_size[1], self.image_size[0]):
+                w, h = self.image_size
+                raise ValueError(f"overlay: expected shape ({h}, {w}, 3), got {overlay.shape}")
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(labels), allow_pickle=False)
+        atomic_write_bytes(self.label_path(index), buf.getvalue(), fsync=self.fsync)
+        if overlay is not None:
+            write_png(self.overlay_path(index), overlay, fsync=self.fsync)
+        self.frames_written.add(index)
 
     # -- CSV tables
     @staticmethod
@@ -453,7 +499,8 @@ class ResultsWriter:
         """Append rows to ``joints.csv`` and rewrite it atomically.
 
         Each row has exactly the keys ``frame, joint, part_a, part_b, x, y`` (plus ``z``
-        when ``joint_dim == 3``); ``x, y`` are pixel coordinates of the joint.
+        when ``joint_dim == 3``); ``x, y`` are pixel coordinates of the joint (3-D
+        joints: ``x, y, z`` in the units of the point clouds).
         """
         rows = list(rows)
         if not rows:
@@ -470,7 +517,7 @@ class ResultsWriter:
         Raises:
             ValueError: the summary does not follow the contract; nothing is written.
         """
-        validate_summary(summary, image_size=self.image_size)
+        validate_summary(summary, image_size=self.image_size, allow_null_image_size=self.image_size is None)
         try:
             text = json.dumps(summary, indent=2, default=_json_default, allow_nan=False)
         except ValueError as exc:

@@ -1,0 +1,252 @@
+"""The 3D part-decomposition state machine (torch_artseg.segmentation.tracker3d).
+
+End to end on synthetic surface point clouds with noise 1 % of the object's size:
+a 3-link chain with non-parallel hinges must give 3 parts and 2 joints within 2 % of
+the size; an elastic rod bending smoothly must never split. Unit tests cover the kink
+criterion, the end-zone frames and the joint estimate.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torch_artseg.data.synthetic3d import chain_3link_cloud, elastic_rod_cloud
+from torch_artseg.models.part import PartModel
+from torch_artseg.segmentation.joints import solve_joint
+from torch_artseg.segmentation.tracker3d import (
+    ArticulatedTracker3D,
+    CentrelineProfile,
+    KinkOptions,
+    Tracker3DOptions,
+    axis_points,
+    centreline_profile,
+    kink_analysis,
+    solve_axis_joint,
+    zone_frame,
+)
+
+FAST = Tracker3DOptions(max_points=1000)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The tracker's many small operations run fastest (and reproducibly) on one thread."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _run(seq, options=FAST):
+    tr = ArticulatedTracker3D(options=options)
+    states = [tr.step(torch.from_numpy(seq.points[t])) for t in range(seq.n_frames)]
+    return tr, states
+
+
+def _joint_errors(seq, states):
+    """Median distance (over the frames it is reported) of each joint to its nearest true joint."""
+    errs: dict[int, list] = {}
+    for t, st in enumerate(states):
+        for j, x in st.joints:
+            d = np.linalg.norm(seq.joints[t] - x.numpy(), axis=1)
+            errs.setdefault(j.id, []).append((int(np.argmin(d)), float(d.min())))
+    out = {}
+    for jid, v in errs.items():
+        ks = {k for k, _ in v}
+        out[jid] = (ks, float(np.median([e for _, e in v])), len(v))
+    return out
+
+
+@pytest.fixture(scope="module")
+def chain3():
+    seq = chain_3link_cloud(frames=30, seed=1, n_points=1200)
+    tr, states = _run(seq)
+    return seq, tr, states
+
+
+def test_three_link_chain_gives_three_parts_and_two_joints_within_two_percent(chain3):
+    seq, tr, states = chain3
+    assert len(tr.parts) == 3
+    assert len(tr.splits) == 2
+    # one split at a time, each after the joint started bending
+    first_bend = seq.info["straight_frames"]
+    assert all(s.frame > first_bend for s in tr.splits)
+    errs = _joint_errors(seq, states)
+    assert len(errs) == 2
+    matched = set()
+    for jid, (ks, med, n) in errs.items():
+        assert len(ks) == 1 and n >= 3  # always the same true joint, reported for several frames
+        matched |= ks
+        assert med <= 0.02 * seq.size, (jid, med / seq.size)
+    assert matched == {0, 1}
+
+
+def test_three_link_chain_labels_and_lineage(chain3):
+    seq, tr, states = chain3
+    last = states[-1]
+    found = last.labels.numpy()
+    assert found.shape == (seq.n_points,) and set(np.unique(found)) <= {p.id for p in last.parts}
+    # best one-to-one matching of found parts to true links
+    import itertools
+
+    ids = [p.id for p in last.parts]
+    best = max(np.mean([dict(zip(ids, perm)).get(f, -1) == t for f, t in zip(found, seq.labels[-1])])
+               for perm in itertools.permutations([1, 2, 3]))
+    assert best >= 0.9
+    # lineage: the live parts descend from the first part through the recorded splits
+    parents = {s.part for s in tr.splits}
+    assert 1 in parents and all(p.parent in parents for p in tr.parts)
+
+
+def test_elastic_rod_never_splits():
+    seq = elastic_rod_cloud(frames=30, seed=201, n_points=1200)
+    tr, states = _run(seq)
+    assert len(tr.parts) == 1 and not tr.splits and not tr.joints
+    # the part follows the rod's smooth bend
+    bend = abs(seq.info["bend_angles"][-1])
+    assert abs(float(states[-1].params.bending_angle()[0])) == pytest.approx(bend, rel=0.35)
+
+
+def _profile(points, y):
+    return CentrelineProfile(torch.as_tensor(y), torch.as_tensor(points), torch.ones(len(y), dtype=torch.float64))
+
+
+def test_kink_analysis_tells_a_kink_from_a_smooth_bend():
+    hw, L = 0.15, 1.6
+    g = np.random.default_rng(0)
+    y = np.arange(-L + 0.1, L - 0.1, 0.5 * hw)
+    # (a) two straight links meeting at y = 0.3 with a 30 degree kink
+    th = math.radians(30)
+    s = y - 0.3
+    kinked = np.where(s[:, None] < 0, np.stack([0 * s, s, 0 * s], -1),
+                      np.stack([np.sin(th) * s, np.cos(th) * s, 0 * s], -1)) + [0, 0.3, 0]
+    kinked += g.normal(scale=0.004, size=kinked.shape)
+    ka = kink_analysis(_profile(kinked, y), half_width=hw, half_length=L)
+    assert ka.kink and abs(ka.y - 0.3) < 1.5 * hw
+    assert np.linalg.norm(ka.point.numpy() - [0, 0.3, 0]) < hw
+    assert ka.turning == pytest.approx(th, abs=math.radians(5))
+    # (b) an arc turning 100 degrees over the same length: larger total turning, no kink
+    k = math.radians(100) / (2 * L)
+    arc = np.stack([(1 - np.cos(k * (y + L))) / k, np.sin(k * (y + L)) / k, 0 * y], -1)
+    arc += g.normal(scale=0.004, size=arc.shape)
+    kb = kink_analysis(_profile(arc, y), half_width=hw, half_length=L)
+    assert not kb.kink and kb.turning > math.radians(12)
+    # (c) straight: nothing
+    straight = np.stack([0 * y, y, 0 * y], -1) + g.normal(scale=0.004, size=arc.shape)
+    assert not kink_analysis(_profile(straight, y), half_width=hw, half_length=L).kink
+    # a too short profile has no testable slice
+    short = kink_analysis(_profile(kinked[:5], y[:5]), half_width=hw, half_length=L)
+    assert not short.kink and math.isnan(short.y)
+
+
+def test_centreline_profile_follows_a_tube_axis():
+    seq = chain_3link_cloud(frames=2, seed=2, n_points=3000, noise=0.0)
+    m = PartModel(1, dim=3, n_nodes=None, dtype=torch.float64)
+    a, b = seq.link_axes[0, 0], seq.link_axes[0, 3]
+    u = (b - a) / np.linalg.norm(b - a)
+    # a model along the whole (straight, unbent at frame 0) chain
+    ex = np.cross(u, [0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.cross(u, [1.0, 0.0, 0.0])
+    ex /= np.linalg.norm(ex)
+    R = torch.tensor(np.stack([ex, u, np.cross(ex, u)], -1))
+    from torch_artseg.geometry.rotations import matrix_to_quaternion
+
+    with torch.no_grad():
+        m.translation.copy_(torch.tensor(0.5 * (a + b)).reshape(1, 3))
+        m.rotation.copy_(matrix_to_quaternion(R).reshape(1, 4))
+        m.a2.fill_(0.5 * float(np.linalg.norm(b - a)) + seq.radii.max())
+        m.a1.fill_(0.15)
+        m.a3.fill_(0.15)
+    prof = centreline_profile(torch.from_numpy(seq.points[0]), m.params.detach(), options=KinkOptions())
+    assert prof.y.numel() > 20
+    c = prof.centroids.numpy()
+    d = np.linalg.norm(np.cross(c - a, u), axis=1)  # distance to the true (straight) axis
+    assert np.max(d) < 0.1 * seq.radii.min()
+
+
+def test_zone_frames_carry_the_end_zones_rigidly():
+    m = PartModel(2, dim=3, n_nodes=None, dtype=torch.float64)
+    with torch.no_grad():
+        m.b0.copy_(torch.tensor([0.0, 0.8]))
+        m.b1.fill_(-0.3)
+        m.b2.fill_(0.2)
+        m.translation.copy_(torch.tensor([[1.0, 2.0, 3.0], [-1.0, 0.5, 0.0]]))
+        m.rotation.copy_(torch.tensor([[0.9, 0.1, -0.3, 0.2], [0.5, 0.5, 0.5, 0.5]]))
+        m.project_()
+    p = m.params.detach()
+    R0, c0 = zone_frame(p, 0)
+    for side, ys in ((1, torch.tensor([0.4, 0.7, 0.9])), (-1, torch.tensor([-0.9, -0.5]))):
+        R, c = zone_frame(p, side)
+        ys = ys.to(torch.float64)
+        world = axis_points(p, ys)  # (2, M, 3)
+        local = torch.stack([torch.zeros_like(ys), ys, torch.zeros_like(ys)], -1)
+        expect = c.unsqueeze(1) + local @ R.transpose(-1, -2)
+        torch.testing.assert_close(world, expect, atol=1e-12, rtol=0)
+    # without bending every zone frame is the model frame
+    R1, c1 = zone_frame(p.select(slice(0, 1)), 1)
+    torch.testing.assert_close(R1, R0[:1])
+    torch.testing.assert_close(c1, c0[:1])
+
+
+def _hinge_motion(T=12, spread=math.radians(50), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    from torch_artseg.geometry.rotations import quaternion_to_matrix
+
+    def rot(axis, angle):
+        axis = axis / axis.norm()
+        K = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]], dtype=torch.float64)
+        return torch.eye(3, dtype=torch.float64) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+    p0 = torch.tensor([0.0, 0.55, 0.0], dtype=torch.float64)  # the joint on both parts' axes
+    p1 = torch.tensor([0.0, -0.45, 0.0], dtype=torch.float64)
+    hinge = torch.tensor([0.3, 0.0, 1.0], dtype=torch.float64)  # in part 0's frame
+    R0s, c0s, R1s, c1s = [], [], [], []
+    for t in range(T):
+        q = torch.randn(4, generator=g, dtype=torch.float64)
+        R0 = quaternion_to_matrix(q / q.norm())
+        c0 = torch.randn(3, generator=g, dtype=torch.float64)
+        R1 = R0 @ rot(hinge, spread * t / (T - 1))
+        x = c0 + R0 @ p0
+        R0s.append(R0), c0s.append(c0), R1s.append(R1), c1s.append(x - R1 @ p1)
+    return torch.stack(R0s), torch.stack(c0s), torch.stack(R1s), torch.stack(c1s), p0, p1
+
+
+def test_solve_axis_joint_recovers_a_hinge_and_pins_it_to_the_axes():
+    R0, c0, R1, c1, p0, p1 = _hinge_motion()
+    prior = (torch.tensor([0.0, 0.4, 0.0], dtype=torch.float64), torch.tensor([0.0, -0.3, 0.0], dtype=torch.float64))
+    sol = solve_axis_joint(R0, c0, R1, c1, prior=prior)
+    torch.testing.assert_close(sol.p0, p0, atol=2e-3, rtol=0)  # the ridge shifts it by ~1e-3
+    torch.testing.assert_close(sol.p1, p1, atol=2e-3, rtol=0)
+    assert float(sol.residual) < 1e-2
+    # with the axis prior off it is solve_joint
+    plain = solve_axis_joint(R0, c0, R1, c1, prior=prior, axis_weight=0.0)
+    ref = solve_joint(R0, c0, R1, c1, ridge=1e-3, prior=prior)
+    torch.testing.assert_close(plain.p0, ref.p0)
+    # frames sliding along their axes (a fit artefact) bias the plain estimate off the
+    # axes; the axis prior keeps the joint where the axes meet
+    slide = 0.03 * torch.sin(torch.linspace(0, 3, R0.shape[0], dtype=torch.float64))
+    c1s = c1 + slide.unsqueeze(-1) * R1[:, :, 1]
+    biased = solve_joint(R0, c0, R1, c1s, ridge=1e-3, prior=prior)
+    pinned = solve_axis_joint(R0, c0, R1, c1s, prior=prior)
+    err_plain = float((biased.points - (c0 + R0 @ p0)).norm(dim=-1).median())
+    err_axis = float((pinned.points - (c0 + R0 @ p0)).norm(dim=-1).median())
+    assert err_axis < err_plain
+    with pytest.raises(ValueError, match=">= 0"):
+        solve_axis_joint(R0, c0, R1, c1, prior=prior, ridge=-1.0)
+
+
+def test_step_rejects_bad_points_and_options():
+    tr = ArticulatedTracker3D()
+    with pytest.raises(ValueError, match="points"):
+        tr.step(torch.zeros(100, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="at least 32"):
+        tr.step(torch.randn(10, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="finite"):
+        tr.step(torch.full((64, 3), float("nan"), dtype=torch.float64))
+    with pytest.raises(TypeError, match="Tracker3DOptions"):
+        ArticulatedTracker3D(options=object())
+    with pytest.raises(ValueError, match="max_points"):
+        ArticulatedTracker3D(options=Tracker3DOptions(max_points=8))
