@@ -28,7 +28,7 @@ from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
                            part_points)
 from .correspondence import closest_points
-from .forces import data_energy
+from .forces import weighted_data_energy
 from .optimizer import PhysicsOptimizer
 
 __all__ = ["FitResult", "FitHistory", "FitOptions", "fit_part", "init_from_moments", "fit_model"]
@@ -371,6 +371,14 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if weights is not None:
         check_shape(weights, tuple(points.shape[:2]), "weights")
         check_finite(weights, "weights")
+        if bool((weights < 0).any()):
+            raise ValueError(f"weights: expected values >= 0, got minimum {float(weights.min()):.6g}")
+    if options.robust not in (None, "cauchy", "huber"):
+        raise ValueError(f"robust: expected one of (None, 'cauchy', 'huber'), got {options.robust!r}")
+    if options.robust is not None and not options.robust_scale > 0:
+        raise ValueError(f"robust_scale: expected > 0, got {options.robust_scale}")
+    if options.search not in ("segment", "vertex"):
+        raise ValueError(f"search: expected 'segment' or 'vertex', got {options.search!r}")
     n_data = w.sum(-1).clamp_min(1.0)
     hist = FitHistory() if log else None
     o = options
@@ -400,8 +408,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         scale = o.robust_scale * (model.a0 * model.a1).detach()
         if index is None:
             index = cache.search(samples.detach(), None if opt.converged is None else ~opt.converged)
-        de = data_energy(points, samples, mask=mask, weights=w, robust=o.robust, robust_scale=scale,
-                         closed=closed, index=index)
+        de = weighted_data_energy(points, samples, w, robust=o.robust, robust_scale=scale, closed=closed,
+                                  index=index)
         if include_local and model.local is not None:
             ke = def_scale * model.deformation_energy(w0=w0, w1=w1)
         else:

@@ -17,7 +17,7 @@ from .._checks import check_finite, check_floating, check_positive, check_shape
 from .._ops import sqnorm
 from .correspondence import closest_points
 
-__all__ = ["robust_rho", "data_energy", "DataForceLoss"]
+__all__ = ["robust_rho", "data_energy", "weighted_data_energy", "DataForceLoss"]
 
 _ROBUST = (None, "cauchy", "huber")
 
@@ -103,13 +103,40 @@ def data_energy(data: Tensor, samples: Tensor, *, mask: Tensor | None = None,
         check_finite(weights, "weights")
         if bool((weights < 0).any()):
             raise ValueError(f"weights: expected values >= 0, got minimum {float(weights.min()):.6g}")
-    sq = _sq_dist(data, samples, closed=closed, index=index)
-    if robust is not None and not isinstance(robust_scale, (int, float)):
-        robust_scale = torch.as_tensor(robust_scale).reshape(-1, *([1] * (sq.dim() - 1)))
-    rho = robust_rho(sq, kind=robust, scale=robust_scale)
-    w = torch.ones_like(rho) if weights is None else weights.to(rho.dtype)
+    if robust is not None:
+        check_positive(torch.as_tensor(robust_scale, dtype=data.dtype), "robust_scale")
+    w = torch.ones(data.shape[:2], dtype=data.dtype, device=data.device) if weights is None else weights.to(data.dtype)
     if mask is not None:
         w = w * mask.to(w.dtype)
+    return weighted_data_energy(data, samples, w, robust=robust, robust_scale=robust_scale, closed=closed, index=index)
+
+
+def weighted_data_energy(data: Tensor, samples: Tensor, w: Tensor, *, robust: str | None = None,
+                         robust_scale: Tensor | float = 1.0, closed: bool = True,
+                         index: Tensor | None = None) -> Tensor:
+    """:func:`data_energy` without input checks, for inner loops whose inputs were checked once.
+
+    Args:
+        data: ``(B, N, d)`` finite data (padding already zeroed); samples: ``(B, M, d)``;
+        w: ``(B, N)`` non-negative weights with the mask folded in; robust, robust_scale
+            (positive), closed, index: as for :func:`data_energy`.
+
+    Returns:
+        ``(B,)`` energies.
+    """
+    sq = _sq_dist(data, samples, closed=closed, index=index)
+    if robust is None:
+        rho = sq
+    else:
+        c = torch.as_tensor(robust_scale, dtype=sq.dtype, device=sq.device)
+        if c.dim():
+            c = c.reshape(-1, *([1] * (sq.dim() - 1)))
+        c2 = c * c
+        if robust == "cauchy":
+            rho = c2 * torch.log1p(sq / c2)
+        else:
+            r = torch.sqrt(sq.clamp_min(torch.finfo(sq.dtype).tiny))
+            rho = torch.where(r <= c, sq, 2.0 * c * r - c2)
     return 0.5 * (w * rho).sum(-1)
 
 

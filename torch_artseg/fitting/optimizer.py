@@ -165,7 +165,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         scale_b = self.dt * active.to(self.dt.dtype)
         # propose q + dt D^-1 (f_q - K q) = q - dt D^-1 grad E
         with torch.no_grad():
-            steps, _ = self._directions(scale_b)
+            steps, _, held = self._directions(scale_b)
             for _, p in self._params():
                 self.state[p]["q0"] = p.detach().clone()
             for p, step in steps:
@@ -193,7 +193,8 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             # dt-independent convergence test: the preconditioned decrement
             # g^T D^-1 g (the energy a unit step would remove; over the
             # coordinates that ``project`` leaves free) is small
-            _, dec = self._directions(self.dt * active.to(self.dt.dtype))
+            # (the coordinates held at a bound are those of this step's projection test)
+            _, dec, _ = self._directions(self.dt * active.to(self.dt.dtype), held=held)
             rel = dec <= tol
             # a rejected step whose energy change is within the tolerance also
             # counts as quiet: the item is stationary to within rtol
@@ -209,7 +210,8 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         return e_new
 
     @torch.no_grad()
-    def _directions(self, scale_b: Tensor) -> tuple[list[tuple[Tensor, Tensor]], Tensor]:
+    def _directions(self, scale_b: Tensor, held: dict[int, Tensor] | None = None
+                    ) -> tuple[list[tuple[Tensor, Tensor]], Tensor, dict[int, Tensor]]:
         """Steps ``D^-1 grad`` per parameter and the per-item decrement ``(B,)``.
 
         With ``project``, a trial step of ``scale_b`` (``dt`` per item) is
@@ -217,11 +219,16 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         bound, pushed outwards: more than half of their move undone). Those are
         decoupled from the others in a matrix damping (a projected Newton step,
         which is a descent direction, unlike the projection of the full
-        coupled step) and left out of the decrement.
+        coupled step) and left out of the decrement. ``held`` from an earlier call skips
+        that test (the decrement after a step uses the step's own held coordinates).
+        Returns the steps, the decrement and the held coordinates.
         """
-        raw = [ps for g in self.param_groups for ps in self._group_steps(g)]
         B = scale_b.shape[0]
-        held: dict[int, Tensor] = {}
+        if held is not None:
+            steps = [ps for g in self.param_groups for ps in self._group_steps(g, held or None)]
+            return steps, self._decrement(steps, held, B, scale_b), held
+        raw = [ps for g in self.param_groups for ps in self._group_steps(g)]
+        held = {}
         if self.project is not None and raw:
             saved = [p.detach().clone() for p, _ in raw]
             moves = [self._bview(scale_b, p) * st for p, st in raw]
@@ -238,13 +245,16 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         steps = raw
         if held:
             steps = [ps for g in self.param_groups for ps in self._group_steps(g, held)]
-        dec = torch.zeros(B, dtype=scale_b.dtype, device=scale_b.device)
+        return steps, self._decrement(steps, held, B, scale_b), held
+
+    def _decrement(self, steps, held: dict[int, Tensor], B: int, like: Tensor) -> Tensor:
+        dec = torch.zeros(B, dtype=like.dtype, device=like.device)
         for p, st in steps:
             term = self.state[p]["g0"] * st
             if id(p) in held:
                 term = term.masked_fill(held[id(p)], 0.0)
             dec = dec + term.reshape(B, -1).sum(-1).to(dec.dtype)
-        return steps, dec
+        return dec
 
     def _group_steps(self, g: dict, held: dict[int, Tensor] | None = None) -> list[tuple[Tensor, Tensor]]:
         """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping).

@@ -92,13 +92,15 @@ def atomic_write_text(path: str | os.PathLike, text: str, *, fsync: bool = False
     return atomic_write_bytes(path, text.encode("utf-8"), fsync=fsync)
 
 
-def write_png(path: str | os.PathLike, image: np.ndarray, *, fsync: bool = False) -> Path:
+def write_png(path: str | os.PathLike, image: np.ndarray, *, fsync: bool = False, compression: int = 1) -> Path:
     """Encode an image as PNG and write it atomically.
 
     Args:
         path: target file (``.png``).
         image: ``uint8`` or ``uint16`` array ``(H, W)`` (gray / labels), ``(H, W, 3)``
             **RGB** or ``(H, W, 4)`` RGBA.
+        compression: zlib level 0-9 (default 1: fast, files a little larger than
+            OpenCV's default 3; PNG is lossless at every level).
 
     Returns:
         The target path.
@@ -112,7 +114,9 @@ def write_png(path: str | os.PathLike, image: np.ndarray, *, fsync: bool = False
         img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
     elif img.ndim != 2:
         raise ValueError(f"image: expected shape (H, W), (H, W, 3) or (H, W, 4), got {img.shape}")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    if not (isinstance(compression, int) and 0 <= compression <= 9):
+        raise ValueError(f"compression: expected an int in 0..9, got {compression!r}")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, compression])
     if not ok:
         raise OSError(f"could not encode PNG for '{path}'")
     return atomic_write_bytes(path, buf.tobytes(), fsync=fsync)

@@ -27,6 +27,7 @@ done by :mod:`torch_artseg.pipeline`.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -184,6 +185,12 @@ class FrameState(NamedTuple):
     weights: Tensor
     rms: Tensor
     split: SplitEvent | None
+
+
+@functools.lru_cache(maxsize=8)
+def _chi2_1(prob: float) -> float:
+    """Chi-square quantile with one degree of freedom (cached: the same every frame)."""
+    return float(chi2_quantile(prob, 1, dtype=torch.float64))
 
 
 def _extrapolate(cur: PartParams, prev: PartParams | None, damping: float) -> PartParams:
@@ -449,7 +456,7 @@ class ArticulatedTracker:
         with torch.no_grad():
             samples = part_points(init, u_s)
             corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples, search="vertex")
-        thr = float(chi2_quantile(o.gate_prob, 1, dtype=points.dtype))
+        thr = _chi2_1(o.gate_prob)
         accept = torch.ones(K, points.shape[0], dtype=torch.bool, device=points.device)
         for k, P in enumerate(covs):
             if P is None:
