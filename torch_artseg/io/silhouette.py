@@ -520,11 +520,10 @@ class Segmenter:
     def _grow_faint_box(self, mask: np.ndarray, z: np.ndarray, img: np.ndarray, bg: np.ndarray):
         wt = np.float32(self.weak_threshold)
         g = cv2.getGaussianKernel(5, 1.0).astype(np.float32)
-        kern = g @ g.T
         diff = cv2.subtract(img, bg)
         # noise of the full-kernel average, per channel, on background away from the object
         far = cv2.dilate(mask, self._kernel5, iterations=3) == 0
-        res = cv2.filter2D(diff, -1, kern)[far]
+        res = cv2.sepFilter2D(diff, -1, g, g)[far]
         if len(res) < 50:
             return None
         _, noise_s = self._mad(res)
@@ -537,8 +536,8 @@ class Segmenter:
             if not ring.any():
                 break
             outside = (grown == 0).astype(np.float32)
-            wsum = cv2.filter2D(outside, -1, kern)
-            part = cv2.filter2D(cv2.multiply(diff, cv2.merge([outside] * 3)), -1, kern)
+            wsum = cv2.sepFilter2D(outside, -1, g, g)
+            part = cv2.sepFilter2D(diff * outside[..., None], -1, g, g)
             # outside-only sum (conservative next to the object: the missing weight counts as 0)
             zs = np.sqrt(np.square(part / noise_s.reshape(1, 1, 3)).sum(-1))
             mean = part / np.maximum(wsum, np.float32(1e-3))[..., None]
