@@ -507,27 +507,29 @@ class Segmenter:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return mask
         box = (slice(y0, y1), slice(x0, x1))
-        grown_box = self._grow_faint_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(z[box]),
-                                         np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box]))
-        if grown_box is None:
+        # noise of the smoothed difference, per channel, on the frame's background away from
+        # the object (a subgrid of the whole frame)
+        g = cv2.getGaussianKernel(5, 1.0).astype(np.float32)
+        far = cv2.dilate(mask, self._kernel5, iterations=3) == 0
+        step = self._grids["fine"][0]
+        res = cv2.sepFilter2D(cv2.subtract(img, bg), -1, g, g)[::step, ::step][far[::step, ::step]]
+        if len(res) < 50:
             return mask
+        _, noise_s = self._mad(res)
+        noise_s = np.maximum(noise_s, np.float32(0.25 / 255.0)).astype(np.float32)
+        grown_box = self._grow_faint_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(z[box]),
+                                         np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box]), noise_s)
         grown = mask.copy()
         grown[box] = grown_box
         added = (grown > 0) & (mask == 0)
         np.putmask(score, added, np.maximum(score, np.float32(0.55)))
         return grown
 
-    def _grow_faint_box(self, mask: np.ndarray, z: np.ndarray, img: np.ndarray, bg: np.ndarray):
+    def _grow_faint_box(self, mask: np.ndarray, z: np.ndarray, img: np.ndarray, bg: np.ndarray,
+                        noise_s: np.ndarray) -> np.ndarray:
         wt = np.float32(self.weak_threshold)
         g = cv2.getGaussianKernel(5, 1.0).astype(np.float32)
         diff = cv2.subtract(img, bg)
-        # noise of the full-kernel average, per channel, on background away from the object
-        far = cv2.dilate(mask, self._kernel5, iterations=3) == 0
-        res = cv2.sepFilter2D(diff, -1, g, g)[far]
-        if len(res) < 50:
-            return None
-        _, noise_s = self._mad(res)
-        noise_s = np.maximum(noise_s, np.float32(0.25 / 255.0)).astype(np.float32)
         near = cv2.dilate(z * mask.astype(np.float32), self._kernel5)
         faint_edge = (near > 0) & (near < 6.0 * wt)
         grown = mask.copy()
