@@ -384,3 +384,25 @@ def test_tracker_failure_is_an_internal_error(seq, tmp_path, monkeypatch):
     assert s["frames"] == 1 and "diverged" in s["error"]
     assert (tmp_path / "out" / "labels" / "0000.png").is_file()
     assert not (tmp_path / "out" / "labels" / "0001.png").exists()
+
+
+def test_background_writer_keeps_order_and_reports_errors():
+    from torch_artseg.pipeline import _BackgroundWriter
+    out = []
+    bw = _BackgroundWriter(depth=2)
+    for i in range(6):
+        bw.submit(out.append, i)
+    bw.drain()
+    assert out == list(range(6))
+
+    def boom(_):
+        raise OSError("disk full")
+
+    bw.submit(boom, 0)
+    bw.submit(out.append, 99)  # later writes still run
+    with pytest.raises(OSError, match="disk full"):
+        bw.drain()
+    assert out[-1] == 99
+    bw.submit(boom, 0)
+    bw.drain(quiet=True)  # on an error path: logged, not raised
+    bw.close()

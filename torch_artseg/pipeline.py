@@ -379,6 +379,7 @@ def run_sequence(
                         spacing=used_spacing, error=error)
 
     writer.write_summary(summary())
+    output = _BackgroundWriter()
     it = iter(source)
     try:
         for t in range(n_frames):
@@ -461,24 +462,27 @@ def run_sequence(
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
             if masks is None and not merged:
                 colours.update(frame, labels > 0)
-            writer.write_frame(t, labels=labels, overlay=overlay)
-            writer.add_part_rows(_part_rows(t, state))
-            writer.add_joint_rows(_joint_rows(t, state))
             n_done = t + 1
-            writer.write_summary(summary())
+            output.submit(_write_outputs, writer, t, labels, overlay, _part_rows(t, state),
+                          _joint_rows(t, state), summary())
             logger.debug("frame %d: %d parts, %d joints, split=%s", t, len(state.parts),
                          len(state.joints), state.split)
             if progress is not None:
                 progress(t, n_frames)
+        output.drain()
     except InputError as exc:
+        output.drain(quiet=True)  # every finished frame's outputs are on disk first
         writer.write_summary(summary(error=str(exc)))
         raise
     except BaseException as exc:
+        output.drain(quiet=True)
         try:
             writer.write_summary(summary(error=f"{type(exc).__name__}: {exc}"))
         except Exception:  # never mask the original error
             logger.exception("could not write the summary after an error")
         raise
+    finally:
+        output.close()
     final = summary()
     writer.write_summary(final)
     seconds = float(final["timing"]["seconds"])
@@ -486,6 +490,52 @@ def run_sequence(
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def _write_outputs(writer: ResultsWriter, t: int, labels: np.ndarray, overlay: np.ndarray,
+                   part_rows: list, joint_rows: list, summary: dict) -> None:
+    """One frame's outputs, in the order a reader may rely on: images, tables, summary."""
+    writer.write_frame(t, labels=labels, overlay=overlay)
+    writer.add_part_rows(part_rows)
+    writer.add_joint_rows(joint_rows)
+    writer.write_summary(summary)
+
+
+class _BackgroundWriter:
+    """Writes each frame's outputs on one background thread, in submission order, while
+    the next frame is processed (PNG encoding and file writes release the GIL). At most
+    ``depth`` frames wait; an error of a write is raised at the next submit or drain."""
+
+    def __init__(self, depth: int = 3) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="artseg-writer")
+        self._pending: list = []
+        self._depth = depth
+
+    def submit(self, fn, *args) -> None:
+        while self._pending and (self._pending[0].done() or len(self._pending) >= self._depth):
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(fn, *args))
+
+    def drain(self, *, quiet: bool = False) -> None:
+        """Wait for every submitted write; re-raise the first error unless ``quiet``."""
+        first = None
+        while self._pending:
+            try:
+                self._pending.pop(0).result()
+            except Exception as exc:  # keep waiting for the others
+                if first is None:
+                    first = exc
+                else:
+                    logger.exception("a background write failed")
+        if first is not None:
+            if not quiet:
+                raise first
+            logger.error("a background write failed: %s", first)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
 
 
 def write_synthetic_frames(seq: Any, folder: str | os.PathLike) -> list[Path]:
