@@ -299,3 +299,18 @@ def test_energy_gradient_equals_gradient_through_the_full_projection(closed):
     torch.testing.assert_close(e.detach(), 0.5 * closest_points(data, samples, closed=closed).sq_dist.sum(-1).detach())
     torch.testing.assert_close(gd, rd, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(gs, rs, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("robust", [None, "cauchy", "huber"])
+def test_weighted_data_energy_equals_data_energy(robust):
+    from torch_artseg.fitting.forces import weighted_data_energy
+    p = _params(3)
+    data = _data(p, 50, sigma=2.0)
+    samples = _samples(p)
+    g = torch.Generator().manual_seed(3)
+    w = torch.rand(3, 50, generator=g, dtype=data.dtype)
+    mask = torch.rand(3, 50, generator=g) > 0.2
+    ref = data_energy(data, samples, mask=mask, weights=w, robust=robust, robust_scale=1.5)
+    out = weighted_data_energy(data.masked_fill(~mask.unsqueeze(-1), 0.0), samples, w * mask, robust=robust,
+                               robust_scale=1.5)
+    torch.testing.assert_close(out, ref)
