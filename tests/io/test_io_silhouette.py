@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -126,3 +127,28 @@ def test_faint_shaded_side_joins_the_object():
     assert recall(with_h) > recall(without) + 0.05
     assert recall(with_h) > 0.9
     assert (with_h & ~bar).sum() < 0.03 * bar.sum()
+
+
+def test_adjacent_edge_contrast_follows_a_dark_rim():
+    """A bar brighter in its middle than at its rim (a shaded cylinder): relative to the
+    contrast just inside the edge, the silhouette keeps the rim; relative to the interior
+    average it loses some of it."""
+    rng = np.random.default_rng(2)
+    h, w = 100, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    r = 9.0
+    d = np.abs(yy - 50.0)
+    inside = (d <= r) & (xx > 20) & (xx < 140)
+    profile = np.sqrt(np.clip(1.0 - (d / r) ** 2, 0.0, 1.0))  # Lambertian-like: dark at the rim
+    img = np.full((h, w, 3), 0.15)
+    img[inside] = 0.15 + (0.05 + 0.6 * profile[inside])[:, None] * np.array([1.0, 0.8, 0.6])
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)  # optics: a blurred edge
+    img = np.clip(img + rng.normal(0, 3 / 255, img.shape), 0, 1)
+    frame = (img * 255).round().astype(np.uint8)
+    wide = Segmenter(weak_threshold=None).segment(frame).mask
+    adj = Segmenter(weak_threshold=None, edge_contrast="adjacent").segment(frame).mask
+    rec = lambda m: (m & inside).sum() / inside.sum()  # noqa: E731
+    assert rec(adj) > rec(wide)
+    assert (adj & ~inside).sum() < 0.05 * inside.sum()
+    with pytest.raises(ValueError, match="edge_contrast"):
+        Segmenter(edge_contrast="max")

@@ -152,6 +152,10 @@ class Segmenter:
             typical contrast (default 0.5).
         weak_threshold: hysteresis where the object's edge is faint (a dark shaded side):
             connected pixels above this distance (noise units) join it (default 4; None: off).
+        edge_contrast: the object contrast that the sub-pixel edge (score 0.5) is relative to:
+            ``"interior"`` (default), a Gaussian average over the object's interior (sigma at
+            least 3 px); ``"adjacent"``, the interior within 3 px of the edge, which follows a
+            rim darker than the middle (shaded cylinders) and moves such edges outwards.
     """
 
     def __init__(
@@ -167,7 +171,11 @@ class Segmenter:
         fill_holes: bool = True,
         contrast_fraction: float = 0.5,
         weak_threshold: float | None = 4.0,
+        edge_contrast: str = "interior",
     ) -> None:
+        if edge_contrast not in ("interior", "adjacent"):
+            raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
+        self.edge_contrast = edge_contrast
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
         self.contrast_fraction = contrast_fraction
@@ -459,6 +467,14 @@ class Segmenter:
         den = cv2.GaussianBlur(core_f, (0, 0), sig)
         eps = np.float32(1e-2)
         level = (num + eps * np.float32(level_glob)) / (den + eps)
+        if self.edge_contrast == "adjacent":
+            # next to the object, the contrast of its interior just inside (within 3 px): a
+            # cylinder's rim is darker than its middle, and the edge's midpoint is relative to it
+            zcore = cv2.multiply(zc, core_f)
+            num_a = cv2.boxFilter(zcore, -1, (7, 7), normalize=True)
+            den_a = cv2.boxFilter(core_f, -1, (7, 7), normalize=True)
+            near = den_a > np.float32(0.05)
+            level = np.where(near, num_a / np.maximum(den_a, np.float32(1e-6)), level)
         score[y0:y1, x0:x1] = zc / np.maximum(level, lev_min)
         np.clip(score, 0.0, 1.0, out=score)
         np.putmask(score, shadow & (score > 0.45), np.float32(0.45))
