@@ -187,7 +187,6 @@ def _outlines(state: FrameState, n: int) -> list[tuple[int, np.ndarray]]:
     if not state.parts:
         return []
     params = state.params
-    t = params.pose.translation
     u = contour_u_even(params.shape, n)
     with torch.no_grad():
         if params.local is None:  # no FEM displacements: no validation, NaNs are dropped below
@@ -243,14 +242,16 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _summary(*, n_done: int, image_size, tracker: ArticulatedTracker, state: FrameState | None,
-             seconds: float, n_input: int, input_path: str | None, spacing: float | None,
-             error: str | None) -> dict:
+def summary_dict(*, n_done: int, image_size: Sequence[int] | None, tracker: Any, state: Any,
+                 seconds: float, n_input: int, input_path: str | None, error: str | None,
+                 dims: int = 2, extra: dict | None = None) -> dict:
+    """The ``summary.json`` of DESIGN.md §6 for a run of ``tracker`` (2D or 3D) after
+    ``n_done`` of ``n_input`` frames; joint positions keep ``dims`` coordinates, ``extra``
+    keys follow ``complete``."""
     positions = {}
     if state is not None:
         for joint, x in state.joints:
-            x = x.detach().reshape(-1)
-            positions[int(joint.id)] = [_finite_or_none(float(x[0])), _finite_or_none(float(x[1]))]
+            positions[int(joint.id)] = [_finite_or_none(float(v)) for v in x.detach().reshape(-1)[:dims]]
     parts = [{"id": int(p.id), "parent": None if p.parent is None else int(p.parent),
               "created_frame": int(p.created_frame)} for p in tracker.parts] if n_done else []
     splits = [{"frame": int(s.frame), "part": int(s.part), "into": [int(s.into[0]), int(s.into[1])]}
@@ -267,7 +268,7 @@ def _summary(*, n_done: int, image_size, tracker: ArticulatedTracker, state: Fra
     out = {
         "version": SUMMARY_VERSION,
         "frames": int(n_done),
-        "image_size": [int(image_size[0]), int(image_size[1])],
+        "image_size": None if image_size is None else [int(image_size[0]), int(image_size[1])],
         "parts": parts,
         "splits": splits,
         "joints": joints,
@@ -275,10 +276,9 @@ def _summary(*, n_done: int, image_size, tracker: ArticulatedTracker, state: Fra
         "input_frames": int(n_input),
         "complete": error is None and n_done == n_input,
     }
+    out.update(extra or {})
     if input_path is not None:
         out["input"] = input_path
-    if spacing is not None:
-        out["contour_spacing"] = float(spacing)
     if error is not None:
         out["error"] = error
     return out
@@ -374,9 +374,10 @@ def run_sequence(
     used_spacing: float | None = spacing
 
     def summary(error: str | None = None) -> dict:
-        return _summary(n_done=n_done, image_size=image_size, tracker=tracker, state=state,
-                        seconds=time.perf_counter() - start, n_input=n_frames, input_path=input_path,
-                        spacing=used_spacing, error=error)
+        return summary_dict(n_done=n_done, image_size=image_size, tracker=tracker, state=state,
+                            seconds=time.perf_counter() - start, n_input=n_frames, input_path=input_path,
+                            error=error,
+                            extra=None if used_spacing is None else {"contour_spacing": float(used_spacing)})
 
     writer.write_summary(summary())
     output = _BackgroundWriter()

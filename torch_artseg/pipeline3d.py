@@ -39,8 +39,8 @@ import numpy as np
 import torch
 
 from .io import InputError, ResultsWriter, draw_overlay, part_color
-from .io.results import SUMMARY_VERSION
 from .models.part import PartModel
+from .pipeline import _frame_label, summary_dict
 from .segmentation.tracker3d import ArticulatedTracker3D, FrameState3D, Tracker3DOptions
 
 __all__ = [
@@ -111,12 +111,6 @@ def _as_source(clouds: Any):
                     f"(T, N, 3) or a sequence of (N, 3) arrays, got {type(clouds).__name__}")
 
 
-def _frame_label(i: int, names: Sequence[str] | None) -> str:
-    if names is not None and i < len(names) and not str(names[i]).startswith("#"):
-        return f"{i} ({names[i]})"
-    return str(i)
-
-
 def _check_frame(arr: Any, label: str) -> np.ndarray:
     a = np.asarray(arr)
     if a.dtype == object or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
@@ -161,50 +155,6 @@ def _joint_rows(frame: int, state: FrameState3D) -> list[dict]:
         rows.append({"frame": frame, "joint": int(joint.id), "part_a": int(joint.a), "part_b": int(joint.b),
                      "x": float(x[0]), "y": float(x[1]), "z": float(x[2])})
     return rows
-
-
-def _finite_or_none(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
-def _summary(*, n_done: int, tracker: ArticulatedTracker3D, state: FrameState3D | None, seconds: float,
-             n_input: int, input_path: str | None, n_points: int | None, error: str | None) -> dict:
-    positions = {}
-    if state is not None:
-        for joint, x in state.joints:
-            positions[int(joint.id)] = [_finite_or_none(float(v)) for v in x.detach().reshape(-1)[:3]]
-    parts = [{"id": int(p.id), "parent": None if p.parent is None else int(p.parent),
-              "created_frame": int(p.created_frame)} for p in tracker.parts] if n_done else []
-    splits = [{"frame": int(s.frame), "part": int(s.part), "into": [int(s.into[0]), int(s.into[1])]}
-              for s in tracker.splits]
-    joints = []
-    for j in tracker.joints:
-        if j.established_frame is None:
-            continue
-        entry = {"id": int(j.id), "parts": [int(j.a), int(j.b)], "established_frame": int(j.established_frame)}
-        if int(j.id) in positions:
-            entry["position"] = positions[int(j.id)]
-        joints.append(entry)
-    fps = n_done / seconds if seconds > 0 else 0.0
-    out = {
-        "version": SUMMARY_VERSION,
-        "frames": int(n_done),
-        "image_size": None,
-        "parts": parts,
-        "splits": splits,
-        "joints": joints,
-        "timing": {"seconds": float(seconds), "frames_per_second": float(fps)},
-        "input_frames": int(n_input),
-        "complete": error is None and n_done == n_input,
-        "data": "point_cloud",
-    }
-    if n_points is not None:
-        out["points"] = int(n_points)
-    if input_path is not None:
-        out["input"] = input_path
-    if error is not None:
-        out["error"] = error
-    return out
 
 
 # ----------------------------------------------------------------------------- overlay
@@ -330,8 +280,12 @@ def run_point_cloud_sequence(
     view: _View | None = None
 
     def summary(error: str | None = None) -> dict:
-        return _summary(n_done=n_done, tracker=tracker, state=state, seconds=time.perf_counter() - start,
-                        n_input=n_frames, input_path=input_path, n_points=n_points, error=error)
+        extra = {"data": "point_cloud"}
+        if n_points is not None:
+            extra["points"] = int(n_points)
+        return summary_dict(n_done=n_done, image_size=None, tracker=tracker, state=state,
+                            seconds=time.perf_counter() - start, n_input=n_frames, input_path=input_path,
+                            error=error, dims=3, extra=extra)
 
     writer.write_summary(summary())
     it = iter(source)
