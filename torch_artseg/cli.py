@@ -132,8 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------- helpers
 
 
-def _options(args):
-    from .segmentation.tracker import TrackerOptions
+def _options(args, *, three_d: bool = False):
+    """Tracker options from the command line: the 2D tracker's, or the 3D one's
+    (``--samples`` N is then a surface grid of N longitudes by N / 5 latitudes)."""
+    if three_d:
+        from .segmentation.tracker3d import Tracker3DOptions as Options
+    else:
+        from .segmentation.tracker import TrackerOptions as Options
 
     changes = {}
     if args.max_parts is not None:
@@ -143,8 +148,8 @@ def _options(args):
     if args.samples is not None:
         if args.samples < 8:
             raise _UsageError(f"--samples: expected at least 8 points, got {args.samples}")
-        changes["n_samples"] = args.samples
-    return dataclasses.replace(TrackerOptions(), **changes)
+        changes["n_samples"] = (max(4, args.samples // 5), args.samples) if three_d else args.samples
+    return dataclasses.replace(Options(), **changes)
 
 
 def _run(frames, out: Path, args, masks=None):
@@ -205,21 +210,6 @@ def _is_point_cloud_input(path: str) -> bool:
         return False
 
 
-def _options3d(args):
-    from .segmentation.tracker3d import Tracker3DOptions
-
-    changes = {}
-    if args.max_parts is not None:
-        changes["max_parts"] = args.max_parts
-    if args.iterations is not None:
-        changes["iterations"] = args.iterations
-    if args.samples is not None:
-        if args.samples < 8:
-            raise _UsageError(f"--samples: expected at least 8 points, got {args.samples}")
-        changes["n_samples"] = (max(4, args.samples // 5), args.samples)
-    return dataclasses.replace(Tracker3DOptions(), **changes)
-
-
 def _print_summary3d(result, out: Path) -> None:
     s = result.summary
     print(f"{PROG}: fitted {s['frames']} point clouds in {result.seconds:.1f} s "
@@ -254,7 +244,7 @@ def _cmd_fit3d(args) -> int:
     if args.spacing is not None:
         raise _UsageError("--spacing: the contour spacing applies to image frames, not to point clouds")
     clouds = open_point_clouds(args.input)
-    options = _options3d(args)
+    options = _options(args, three_d=True)
     out = Path(args.out)
     bar = tqdm(total=len(clouds), unit="frame", desc=PROG, file=sys.stderr,
                disable=args.quiet, leave=False, dynamic_ncols=True)
