@@ -304,3 +304,99 @@ def test_input_errors():
         solve_joint(R0.expand(2, 5, 2, 2), c0, R1.expand(3, 5, 2, 2), c1)
     with pytest.raises(ValueError, match="p1"):
         joint_residuals(R0, c0, R1, c1, p0, torch.zeros(3, dtype=torch.float64))
+
+
+# ----------------------------------------------------------------------------- MAP / robust
+
+from torch_artseg.segmentation.joints import link_point_noise, solve_joint_map, solve_joint_robust  # noqa: E402
+
+
+def test_map_with_isotropic_noise_equals_least_squares():
+    gen = torch.Generator().manual_seed(11)
+    for d in (2, 3):
+        R0, c0, R1, c1, p0, p1 = chain(d, 9, gen=gen)
+        c1 = c1 + 0.01 * torch.randn(c1.shape, generator=gen, dtype=c1.dtype)
+        ls = solve_joint(R0, c0, R1, c1)
+        mp = solve_joint_map(R0, c0, R1, c1, noise=0.3 * torch.eye(d, dtype=torch.float64))
+        torch.testing.assert_close(mp.p0, ls.p0)
+        torch.testing.assert_close(mp.p1, ls.p1)
+        torch.testing.assert_close(mp.residual, ls.residual)
+        assert mp.covariance.shape == (2 * d, 2 * d) and mp.mahalanobis.shape == (9,)
+
+
+def test_map_batched_equals_loop_and_gradcheck():
+    gen = torch.Generator().manual_seed(12)
+    R0, c0, R1, c1, _, _ = chain(2, 7, gen=gen, batch=(3,))
+    N = link_point_noise(R0, 0.1, 0.5) + link_point_noise(R1, 0.1, 0.1)
+    L = torch.zeros(4, 4, dtype=torch.float64)
+    L[0, 0] = L[2, 2] = 4.0
+    batched = solve_joint_map(R0, c0, R1, c1, noise=N, prior_precision=L)
+    for i in range(3):
+        one = solve_joint_map(R0[i], c0[i], R1[i], c1[i], noise=N[i], prior_precision=L)
+        torch.testing.assert_close(batched.p0[i], one.p0)
+        torch.testing.assert_close(batched.covariance[i], one.covariance)
+    c1g = c1[0].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda c: torch.cat(solve_joint_map(R0[0], c0[0], R1[0], c, noise=N[0], prior_precision=L)[:2]), (c1g,))
+
+
+def test_link_point_noise_is_anisotropic_along_the_axis():
+    R = rot2(torch.tensor([0.3], dtype=torch.float64))
+    C = link_point_noise(R, 0.1, 2.0)[0]
+    u, n = R[0, :, 1], R[0, :, 0]
+    torch.testing.assert_close(u @ C @ u, torch.tensor(4.0, dtype=torch.float64))
+    torch.testing.assert_close(n @ C @ n, torch.tensor(0.01, dtype=torch.float64))
+    with pytest.raises(ValueError, match="positive"):
+        link_point_noise(R, 0.0, 1.0)
+
+
+def test_map_tolerates_a_part_sliding_along_its_axis():
+    # part 1 (a middle link) is mislocated along its own axis by a different amount in each
+    # frame; its noise model says so, and the MAP estimate is much closer than plain LS
+    gen = torch.Generator().manual_seed(13)
+    T = 15
+    R0, c0, R1, c1, p0, p1 = chain(2, T, gen=gen)
+    slide = 2.0 * torch.randn(T, generator=gen, dtype=torch.float64)
+    c1s = c1 + slide[:, None] * R1[:, :, 1]
+    plain = solve_joint(R0, c0, R1, c1s)
+    N = link_point_noise(R0, 0.05, 0.05) + link_point_noise(R1, 0.05, 5.0)
+    mp = solve_joint_map(R0, c0, R1, c1s, noise=N)
+    err_plain = float((plain.p0 - p0).norm())
+    err_map = float((mp.p0 - p0).norm())
+    assert err_map < 0.2 * err_plain and err_map < 0.1
+
+
+def test_map_prior_pins_an_undetermined_joint_and_errors():
+    gen = torch.Generator().manual_seed(14)
+    R0, c0, R1, c1, _, _ = chain(2, 6, gen=gen, relative_constant=True)
+    eye = torch.eye(2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="does not determine"):
+        solve_joint_map(R0, c0, R1, c1, noise=eye)
+    q = torch.tensor([1.0, 2.0, 0.0, 0.0], dtype=torch.float64)
+    sol = solve_joint_map(R0, c0, R1, c1, noise=eye, prior_mean=q, prior_precision=1e-3 * torch.eye(4, dtype=torch.float64))
+    assert torch.isfinite(sol.p0).all() and float(sol.residual) < 1e-2  # nearly any attached point fits
+    with pytest.raises(ValueError, match="positive definite"):
+        solve_joint_map(R0, c0, R1, c1, noise=-eye)
+    with pytest.raises(ValueError, match="prior_mean"):
+        solve_joint_map(R0, c0, R1, c1, noise=eye, prior_mean=q)
+    with pytest.raises(ValueError):
+        solve_joint_map(R0, c0, R1, c1, noise=torch.eye(3, dtype=torch.float64))
+
+
+def test_robust_batched_equals_loop():
+    gen = torch.Generator().manual_seed(15)
+    R0, c0, R1, c1, _, _ = chain(2, 10, gen=gen, batch=(2,))
+    c1 = c1.clone()
+    c1[0, 3] += 5.0
+    c1[1, 7] -= 4.0
+    eye = 0.01 * torch.eye(2, dtype=torch.float64)
+    mask = torch.ones(2, 10, dtype=torch.bool)
+    mask[1, 0] = False
+    b = solve_joint_robust(R0, c0, R1, c1, noise=eye, mask=mask)
+    for i in range(2):
+        one = solve_joint_robust(R0[i], c0[i], R1[i], c1[i], noise=eye, mask=mask[i])
+        torch.testing.assert_close(b.estimate.p0[i], one.estimate.p0)
+        torch.testing.assert_close(b.weights[i], one.weights)
+    assert float(b.weights[0, 3]) < 0.05 and float(b.weights[1, 7]) < 0.05 and float(b.weights[1, 0]) == 0.0
+    with pytest.raises(TypeError, match="bool"):
+        solve_joint_robust(R0, c0, R1, c1, noise=eye, mask=mask.double())

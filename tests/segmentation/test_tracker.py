@@ -102,6 +102,7 @@ def test_measure_free_end_moves_a_new_part_end_to_its_data():
 
 def test_robust_joint_ignores_a_bad_frame_and_unseen_frames():
     from torch_artseg.geometry.rotations import angle_to_matrix
+    from torch_artseg.segmentation.joints import solve_joint, solve_joint_robust
     d = torch.float64
     T = 12
     ang = torch.linspace(0.0, 0.8, T, dtype=d)
@@ -113,18 +114,18 @@ def test_robust_joint_ignores_a_bad_frame_and_unseen_frames():
     c1 = joint - (R1 @ p1)
     c1_bad = c1.clone()
     c1_bad[5] += torch.tensor([15.0, -10.0], dtype=d)  # a badly fitted frame
-    sol, res = ArticulatedTracker._robust_joint(R0, c0, R1, c1_bad, [True] * T, 10.0)
-    assert float((sol.p0 - joint).norm()) < 0.5 and res < 0.25 * 10.0  # within the establishing bound
-    plain = torch_artseg_solve(R0, c0, R1, c1_bad)
+    noise = torch.eye(2, dtype=d) * 1.0
+    rob = solve_joint_robust(R0, c0, R1, c1_bad, noise=noise)
+    sol = rob.estimate
+    assert float((sol.p0 - joint).norm()) < 0.5 and float(sol.residual) < 0.25 * 10.0
+    assert float(rob.weights[5]) < 0.05 and float(rob.weights[torch.arange(T) != 5].min()) > 0.5
+    plain = solve_joint(R0, c0, R1, c1_bad)
     assert float((plain.p0 - joint).norm()) > float((sol.p0 - joint).norm())
     # the same frame flagged as unseen (a coasting part) is left out exactly
-    seen = [True] * T
+    seen = torch.ones(T, dtype=torch.bool)
     seen[5] = False
-    sol2, res2 = ArticulatedTracker._robust_joint(R0, c0, R1, c1_bad, seen, 10.0)
-    torch.testing.assert_close(sol2.p0, joint, atol=1e-6, rtol=0)
-    assert res2 < 1e-6
+    rob2 = solve_joint_robust(R0, c0, R1, c1_bad, noise=noise, mask=seen)
+    torch.testing.assert_close(rob2.estimate.p0, joint, atol=1e-6, rtol=0)
+    assert float(rob2.estimate.residual) < 1e-6 and float(rob2.weights[5]) == 0.0
 
 
-def torch_artseg_solve(*args):
-    from torch_artseg.segmentation.joints import solve_joint
-    return solve_joint(*args)

@@ -54,7 +54,8 @@ from torch_artseg._checks import (
     check_tensor,
 )
 
-__all__ = ["JointSolution", "solve_joint", "joint_residuals"]
+__all__ = ["JointSolution", "solve_joint", "joint_residuals", "JointEstimate", "solve_joint_map", "link_point_noise",
+           "RobustJointEstimate", "solve_joint_robust"]
 
 
 class JointSolution(NamedTuple):
@@ -276,3 +277,260 @@ def solve_joint(
     pos = msq > 0
     residual = torch.where(pos, torch.where(pos, msq, torch.ones_like(msq)).sqrt(), torch.zeros_like(msq))
     return JointSolution(p0, p1, points, residual, conditioning)
+
+
+class JointEstimate(NamedTuple):
+    """Result of :func:`solve_joint_map`.
+
+    Attributes:
+        p0, p1: ``(..., d)`` the joint in part 0's and part 1's model frames (world units).
+        points: ``(..., T, d)`` world joint per frame (midpoint of the two parts' copies).
+        residual: ``(...,)`` weighted rms over frames of the gap ``|x0(t) - x1(t)|``, world
+            units (as :attr:`JointSolution.residual`).
+        covariance: ``(..., 2d, 2d)`` posterior covariance of ``[p0; p1]`` (the inverse of the
+            normal matrix, prior included): the Kalman filter's initial state covariance.
+        mahalanobis: ``(..., T)`` per-frame whitened residual ``sqrt(r^T N^-1 r)`` (in units
+            of the frame's noise; about ``sqrt(d)`` for a frame that fits as expected). Detached.
+    """
+
+    p0: Tensor
+    p1: Tensor
+    points: Tensor
+    residual: Tensor
+    covariance: Tensor
+    mahalanobis: Tensor
+
+
+def link_point_noise(R: Tensor, lateral: Tensor | float, axial: Tensor | float) -> Tensor:
+    """Covariance of a point carried by a part whose position is uncertain by ``lateral``
+    across its axis and ``axial`` along it (standard deviations, world units).
+
+    The part's axis is its model ``y`` axis, ``R[..., :, 1]``: a link whose both ends are
+    joints is located along its axis only by those joints, so its ``axial`` uncertainty is
+    much larger than its ``lateral`` one (its sides fix it across).
+
+    Args:
+        R: ``(..., d, d)`` rotations (model frame -> world), d = 2 or 3.
+        lateral, axial: standard deviations (scalars or tensors broadcasting with ``R[..., 0, 0]``).
+
+    Returns:
+        ``(..., d, d)``: ``lateral^2 I + (axial^2 - lateral^2) u u^T`` with ``u = R[..., :, 1]``.
+    """
+    check_tensor(R, "R")
+    check_floating(R, "R")
+    check_shape(R, ("*", (2, 3), (2, 3)), "R")
+    d = R.shape[-1]
+    if R.shape[-2] != d:
+        raise ValueError(f"R: expected square (..., d, d) rotations, got {tuple(R.shape)}")
+    lat = torch.as_tensor(lateral, dtype=R.dtype, device=R.device)
+    ax = torch.as_tensor(axial, dtype=R.dtype, device=R.device)
+    if bool((lat <= 0).any()) or bool((ax <= 0).any()):
+        raise ValueError("lateral, axial: expected positive standard deviations")
+    u = R[..., :, 1]
+    eye = torch.eye(d, dtype=R.dtype, device=R.device)
+    return (lat.square()[..., None, None] * eye
+            + (ax.square() - lat.square())[..., None, None] * u[..., :, None] * u[..., None, :])
+
+
+def solve_joint_map(
+    R0: Tensor,
+    c0: Tensor,
+    R1: Tensor,
+    c1: Tensor,
+    *,
+    noise: Tensor,
+    weights: Tensor | None = None,
+    prior_mean: Tensor | None = None,
+    prior_precision: Tensor | None = None,
+) -> JointEstimate:
+    """The joint of two parts from their motion (seed eq. 8) with per-frame noise and a
+    Gaussian prior: the maximum a posteriori estimate.
+
+    Minimises over ``x = [p0; p1]``
+
+        sum_t w_t r_t^T N_t^-1 r_t + (x - q)^T L (x - q),   r_t = R0(t) p0 - R1(t) p1 - (c1(t) - c0(t))
+
+    with ``N_t`` the covariance of frame ``t``'s residual (e.g. :func:`link_point_noise` of
+    each part, summed) and ``(q, L)`` the prior's mean and precision. Unlike
+    :func:`solve_joint`, the data term is a *sum*: each frame adds its information, so the
+    prior matters only in the directions the motion does not determine yet (no relative
+    rotation; a 3D hinge's axis), and less as frames accumulate. With ``N_t = s^2 I`` and no
+    prior it gives :func:`solve_joint`'s solution. Solved by Cholesky on the normal
+    equations (a ``2d x 2d`` system); differentiable.
+
+    Args:
+        R0, R1: ``(..., T, d, d)`` rotations (model frame -> world), d = 2 or 3.
+        c0, c1: ``(..., T, d)`` part centres, world units.
+        noise: ``(..., T, d, d)`` (or broadcasting, e.g. ``(d, d)``) symmetric positive
+            definite covariance of each frame's residual, world units squared.
+        weights: optional ``(..., T)`` weights in ``[0, 1]`` (robust down-weighting; 0 drops a
+            frame). Default 1.
+        prior_mean: optional ``(..., 2d)`` prior mean of ``[p0; p1]``; default zeros.
+        prior_precision: optional ``(..., 2d, 2d)`` symmetric positive semi-definite prior
+            precision; default none (0).
+
+    Returns:
+        :class:`JointEstimate`.
+
+    Raises:
+        TypeError: non-tensor or non-floating inputs, or mixed dtype/device.
+        ValueError: wrong shapes, non-finite values, non-rotations, negative weights, a
+            ``noise`` that is not positive definite, or a problem the motion and the prior
+            do not determine (no relative rotation and no prior).
+    """
+    T, d = _check_inputs(R0, c0, R1, c1)
+    dtype, device = R0.dtype, R0.device
+    check_tensor(noise, "noise")
+    check_floating(noise, "noise")
+    check_same_device_dtype(R0, {"noise": noise}, "R0")
+    check_shape(noise, ("*", d, d), "noise")
+    check_finite(noise, "noise")
+    batch = broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
+    N = noise if noise.ndim >= 3 else noise.expand(T, d, d)
+    if N.shape[-3] != T:
+        raise ValueError(f"noise: expected (..., {T}, {d}, {d}) or ({d}, {d}), got {tuple(noise.shape)}")
+    L, info = torch.linalg.cholesky_ex(0.5 * (N + N.transpose(-1, -2)))
+    if bool((info != 0).any()):
+        raise ValueError("noise: expected symmetric positive definite covariances")
+    if weights is None:
+        w = torch.ones(T, dtype=dtype, device=device)
+    else:
+        check_tensor(weights, "weights")
+        check_floating(weights, "weights")
+        check_same_device_dtype(R0, {"weights": weights}, "R0")
+        check_shape(weights, ("*", T), "weights")
+        check_finite(weights, "weights")
+        check_positive(weights, "weights", allow_zero=True)
+        w = weights
+    A = torch.cat([R0, -R1], dim=-1)  # (..., T, d, 2d)
+    b = (c1 - c0)[..., None]  # (..., T, d, 1)
+    # whiten: L^-1 A, L^-1 b
+    Aw = torch.linalg.solve_triangular(L, A.expand(*broadcast_shapes(A.shape[:-2], L.shape[:-2]), d, 2 * d),
+                                       upper=False)
+    bw = torch.linalg.solve_triangular(L, b.expand(*broadcast_shapes(b.shape[:-2], L.shape[:-2]), d, 1),
+                                       upper=False)
+    wt = w[..., None, None]
+    H = (wt * Aw.transpose(-1, -2) @ Aw).sum(-3)  # (..., 2d, 2d)
+    g = (wt * Aw.transpose(-1, -2) @ bw).sum(-3)  # (..., 2d, 1)
+    if prior_precision is not None:
+        check_tensor(prior_precision, "prior_precision")
+        check_floating(prior_precision, "prior_precision")
+        check_same_device_dtype(R0, {"prior_precision": prior_precision}, "R0")
+        check_shape(prior_precision, ("*", 2 * d, 2 * d), "prior_precision")
+        check_finite(prior_precision, "prior_precision")
+        Lp = 0.5 * (prior_precision + prior_precision.transpose(-1, -2))
+        if prior_mean is None:
+            q = torch.zeros(2 * d, dtype=dtype, device=device)
+        else:
+            check_tensor(prior_mean, "prior_mean")
+            check_floating(prior_mean, "prior_mean")
+            check_same_device_dtype(R0, {"prior_mean": prior_mean}, "R0")
+            check_shape(prior_mean, ("*", 2 * d), "prior_mean")
+            check_finite(prior_mean, "prior_mean")
+            q = prior_mean
+        H = H + Lp
+        g = g + Lp @ q[..., None]
+    elif prior_mean is not None:
+        raise ValueError("prior_mean: given without prior_precision")
+    Hc, info = torch.linalg.cholesky_ex(0.5 * (H + H.transpose(-1, -2)))
+    if bool((info != 0).any()):
+        raise ValueError("the parts' relative motion does not determine the joint (no relative "
+                         "rotation) and no prior pins it: give prior_precision, or more frames")
+    x = torch.cholesky_solve(g, Hc)[..., 0]  # (..., 2d)
+    cov = torch.cholesky_inverse(Hc)
+    p0, p1 = x[..., :d], x[..., d:]
+    x0 = c0 + (R0 @ p0[..., None, :, None])[..., 0]
+    x1 = c1 + (R1 @ p1[..., None, :, None])[..., 0]
+    rw = (Aw @ x[..., None, :, None] - bw)[..., 0]  # (..., T, d) whitened residuals
+    maha = rw.detach().square().sum(-1).sqrt()
+    wb = w.expand(*maha.shape)
+    gap2 = ((x0 - x1) ** 2).sum(-1)
+    msq = (wb * gap2).sum(-1) / wb.sum(-1).clamp_min(torch.finfo(dtype).tiny)
+    pos = msq > 0
+    residual = torch.where(pos, torch.where(pos, msq, torch.ones_like(msq)).sqrt(), torch.zeros_like(msq))
+    return JointEstimate(p0, p1, 0.5 * (x0 + x1), residual, cov, maha)
+
+
+class RobustJointEstimate(NamedTuple):
+    """Result of :func:`solve_joint_robust`.
+
+    Attributes:
+        estimate: the :class:`JointEstimate` of the last reweighting round (its ``residual``
+            weighted by ``weights``).
+        weights: ``(..., T)`` final frame weights in ``[0, 1]`` (0: left out).
+        whitened: ``(...,)`` weighted rms of the frames' Mahalanobis residuals: about
+            ``sqrt(d)`` when the frames scatter as their ``noise`` says.
+    """
+
+    estimate: JointEstimate
+    weights: Tensor
+    whitened: Tensor
+
+
+def solve_joint_robust(
+    R0: Tensor,
+    c0: Tensor,
+    R1: Tensor,
+    c1: Tensor,
+    *,
+    noise: Tensor,
+    mask: Tensor | None = None,
+    prior_mean: Tensor | None = None,
+    prior_precision: Tensor | None = None,
+    rounds: int = 3,
+    cauchy: float = 2.5,
+    min_scale: float = 0.25,
+) -> RobustJointEstimate:
+    """:func:`solve_joint_map` with frames far off the rest down-weighted.
+
+    Iteratively reweighted: each round solves with the current weights, then gives frame
+    ``t`` the weight ``m_t / (1 + (r_t / (cauchy s))^2)`` (Cauchy), with ``r_t`` its
+    Mahalanobis residual, ``s = max(1.4826 median(r), min_scale)`` over the frames in
+    ``mask`` and ``m_t`` the mask. Frames badly fitted (a part settling after a split, half
+    hidden) lose weight; frames that scatter as the rest keep about their full weight.
+
+    Args:
+        R0, c0, R1, c1, noise, prior_mean, prior_precision: as in :func:`solve_joint_map`.
+        mask: optional ``(..., T)`` bool, the frames to use (e.g. not those where a part
+            coasted on its prediction). If fewer than 3 frames are left, all are used.
+        rounds: reweighting rounds, >= 1 (default 3).
+        cauchy: the Cauchy weight's scale in units of ``s`` (default 2.5).
+        min_scale: lower bound of ``s`` (Mahalanobis units, default 0.25): a near-perfect set
+            of frames does not turn its smallest scatter into outliers.
+
+    Returns:
+        :class:`RobustJointEstimate`.
+
+    Raises:
+        ValueError: as :func:`solve_joint_map`; a mask of the wrong shape; rounds < 1.
+    """
+    T, _ = _check_inputs(R0, c0, R1, c1)
+    if int(rounds) < 1:
+        raise ValueError(f"rounds: expected >= 1, got {rounds}")
+    dtype, device = R0.dtype, R0.device
+    if mask is None:
+        m0 = torch.ones(T, dtype=dtype, device=device)
+    else:
+        check_tensor(mask, "mask")
+        if mask.dtype != torch.bool:
+            raise TypeError(f"mask: expected a bool tensor, got {mask.dtype}")
+        check_shape(mask, ("*", T), "mask")
+        m0 = mask.to(device=device, dtype=dtype)
+        few = m0.sum(-1, keepdim=True) < 3
+        m0 = torch.where(few, torch.ones_like(m0), m0)
+    w = m0
+    for _ in range(int(rounds)):
+        est = solve_joint_map(R0, c0, R1, c1, noise=noise, weights=w, prior_mean=prior_mean,
+                              prior_precision=prior_precision)
+        r = est.mahalanobis
+        m0b = m0.expand_as(r)
+        med = torch.nanmedian(torch.where(m0b > 0, r, torch.full_like(r, float("nan"))), dim=-1).values
+        scale = (1.4826 * med).clamp_min(min_scale)
+        w = m0b / (1.0 + (r / (cauchy * scale[..., None])).square())
+    ws = w.sum(-1).clamp_min(torch.finfo(dtype).tiny)
+    gap2 = joint_residuals(R0, c0, R1, c1, est.p0, est.p1).square().sum(-1)
+    msq = (w * gap2).sum(-1) / ws
+    pos = msq > 0
+    residual = torch.where(pos, torch.where(pos, msq, torch.ones_like(msq)).sqrt(), torch.zeros_like(msq))
+    whitened = ((w * est.mahalanobis.square()).sum(-1) / ws).sqrt()
+    return RobustJointEstimate(est._replace(residual=residual), w, whitened)

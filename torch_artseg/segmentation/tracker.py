@@ -46,7 +46,7 @@ from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
 from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
-from .joints import solve_joint
+from .joints import link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
@@ -65,9 +65,16 @@ class TrackerOptions:
     Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
     joint_min_rotation: relative rotation (radians) over the joint's frames needed to
-    establish it; joint_max_residual: its residual bound in half-widths.
+    establish it; joint_max_residual: its residual bound in half-widths (of a part whose
+    position is uncertain by joint_noise: the bound is on the residual whitened by each
+    frame's noise, times joint_noise).
     joint_stiffness: constraint stiffness per unit of data weight. joint_noise: the
-    Kalman filter's measurement noise in half-widths.
+    uncertainty of a part's position in the joint's equations (eq. 8) and the Kalman
+    filter's measurement noise, in half-widths; joint_axial_noise: the same along the axis
+    of a part whose both ends are joints (a middle link: only the joints locate it there);
+    joint_axis_prior: standard deviation (half-widths) of the prior that holds a joint near
+    both parts' centrelines (None: no prior; it matters only where the motion leaves the
+    joint poorly determined, e.g. little relative rotation).
     gate_prob: chi-square gate of the data around each part's predicted contour (None:
     no gating); data outside every part's gate exert no force (an occluder's edges).
     pose_noise / motion_noise: the pose filter's measurement noise and process noise
@@ -91,6 +98,8 @@ class TrackerOptions:
     joint_max_residual: float = 0.25
     joint_stiffness: float = 0.01
     joint_noise: float = 0.1
+    joint_axial_noise: float = 1.0
+    joint_axis_prior: float | None = 0.15
     robust_scale: float = 1.0
     shape_frames: int = 0
     bending_stiffness: float = 0.002
@@ -551,6 +560,8 @@ class ArticulatedTracker:
             prev, part.report = part.report, rep
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
                 continue
+            if rep.split and self._near_joint(part, rep.kink_y, reach + hw):
+                continue  # the known joint's corner, seen just past the data left out around it
             # a joint's kink persists: the previous frame saw it at the same place (a
             # single frame's kink on a thin part can be contour noise)
             persistent = (o.kink_frames <= 1 or (prev is not None and prev.kink and math.isfinite(prev.kink_y)
@@ -560,6 +571,17 @@ class ArticulatedTracker:
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    def _near_joint(self, part: Part, kink_y: float, dist: float) -> bool:
+        """Whether a kink at model ``y = kink_y`` of ``part`` lies within ``dist`` (px,
+        along its axis) of one of the part's joints."""
+        R, c = _frame_of(part.params)
+        for j in self.joints:
+            if part.id in (j.a, j.b):
+                y = float((R[0].T @ (self._joint_point(j, part.id) - c[0]))[1])
+                if abs(y - kink_y) < dist:
+                    return True
+        return False
 
     def _split(self, i: int, kink_y: float, t: int, points: Tensor) -> SplitEvent:
         o = self.options
@@ -707,25 +729,30 @@ class ArticulatedTracker:
         """World position ``(d,)``: midpoint of the joint's point on each part."""
         return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
 
-    @staticmethod
-    def _robust_joint(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, seen: list, hw: float):
-        """Seed eq. (8) over the joint's frames, robustly: frames where a part coasted are
-        left out and frames that disagree with the rest (a part badly fitted while it
-        settled after a split, or half hidden) are down-weighted (Cauchy, three
-        reweighting rounds, scale from the median frame residual, at least 0.25 half-widths:
-        only frames far off the rest lose weight).
-        Returns the solution and the weighted rms residual."""
-        w0 = torch.tensor(seen, dtype=c0.dtype, device=c0.device)
-        if float(w0.sum()) < 3:
-            w0 = torch.ones_like(w0)
-        w = w0.clone()
-        for _ in range(3):
-            sol = solve_joint(R0, c0, R1, c1, weights=w)
-            r = (R0 @ sol.p0 - R1 @ sol.p1 - (c1 - c0)).norm(dim=-1)  # (T,)
-            scale = max(1.4826 * float(r[w0 > 0].median()), 0.25 * hw)
-            w = w0 / (1.0 + (r / (2.5 * scale)).square())
-        res = float(torch.sqrt((w * r.square()).sum() / w.sum().clamp_min(1e-12)))
-        return sol, res
+    def _joint_noise(self, j: Joint, Ra: Tensor, Rb: Tensor) -> tuple[Tensor, Tensor, float]:
+        """Per-frame residual covariance ``(T, 2, 2)`` of seed eq. (8) for joint ``j`` with
+        the parts' zone rotations ``Ra, Rb (T, 2, 2)``, the prior precision ``(4, 4)`` of
+        ``[p_a; p_b]`` and the smaller half-width.
+
+        Each part's position is uncertain by ``joint_noise`` half-widths; a part whose both
+        ends are joints (a middle link) is located along its axis only by them, so by
+        ``joint_axial_noise`` half-widths there. The prior (``joint_axis_prior`` half-widths,
+        None: none) holds the joint near each part's centreline."""
+        o = self.options
+        n_joints = {}
+        for k in self.joints:
+            for pid in (k.a, k.b):
+                n_joints[pid] = n_joints.get(pid, 0) + 1
+        noise, prec, hws = 0.0, torch.zeros(4, 4, dtype=Ra.dtype, device=Ra.device), []
+        for n, (pid, R) in enumerate(((j.a, Ra), (j.b, Rb))):
+            p = self.part(pid).params
+            hw = float((p.shape.a0 * p.shape.a1)[0])
+            hws.append(hw)
+            axial = o.joint_axial_noise if n_joints.get(pid, 0) >= 2 else o.joint_noise
+            noise = noise + link_point_noise(R, o.joint_noise * hw, axial * hw)
+            if o.joint_axis_prior is not None:
+                prec[2 * n, 2 * n] = 1.0 / (o.joint_axis_prior * hw) ** 2
+        return noise, prec, min(hws)
 
     def _update_joints(self, t: int, *, occluded: bool = False) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
@@ -751,13 +778,17 @@ class ArticulatedTracker:
                 spread = float(wrap_angle(rel - rel[0]).abs().max())
                 if spread < o.joint_min_rotation:
                     continue
-                sol, j.residual = self._robust_joint(R0, c0, R1, c1, j.seen, hw)
-                if j.residual > o.joint_max_residual * hw:
+                noise, prec, hw = self._joint_noise(j, R0, R1)
+                rob = solve_joint_robust(R0, c0, R1, c1, noise=noise, prior_precision=prec,
+                                         mask=torch.tensor(j.seen, device=c0.device))
+                sol, j.residual, whitened = rob.estimate, float(rob.estimate.residual), float(rob.whitened)
+                # the motion must be consistent with a joint: the residual, measured against
+                # each frame's noise (a middle link may slide along its axis), within
+                # joint_max_residual half-widths for two parts of isotropic joint_noise
+                if whitened * math.sqrt(2.0) * o.joint_noise > o.joint_max_residual:
                     continue
                 j.p_a, j.p_b = sol.p0, sol.p1
-                A = torch.cat([torch.cat([R0, -R1], -1)], 0).reshape(-1, 4)
-                sigma2 = max(j.residual, o.joint_noise * hw) ** 2
-                P = sigma2 * torch.linalg.inv(A.T @ A + 1e-9 * torch.eye(4, dtype=A.dtype))
+                P = sol.covariance
                 j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
                 j.established_frame = t
             else:
@@ -769,7 +800,7 @@ class ArticulatedTracker:
                                             torch.eye(4, dtype=ca.dtype, device=ca.device) * sigma2 * 4)
                 H = torch.cat([Ra[0], -Rb[0]], -1)
                 z = cb[0] - ca[0]
-                Rm = torch.eye(2, dtype=z.dtype, device=z.device) * (o.joint_noise * hw) ** 2
+                Rm, _, hw = self._joint_noise(j, Ra[0], Rb[0])
                 Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
                 pred = GaussianState(j.state.x, j.state.P + Q)
                 res = ekf_update(pred, z, None, Rm, H=H)
