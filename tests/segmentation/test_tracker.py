@@ -129,3 +129,47 @@ def test_robust_joint_ignores_a_bad_frame_and_unseen_frames():
     assert float(rob2.estimate.residual) < 1e-6 and float(rob2.weights[5]) == 0.0
 
 
+
+
+def test_three_link_finger_parts_and_both_joints():
+    # the middle link has no free end: only its joints locate it along its axis
+    from torch_artseg.data import finger_3link
+    seq = finger_3link(seed=3, frames=60)
+    tr, states = _run(seq, 60)
+    assert len(tr.parts) == 3 and len(tr.splits) == 2
+    errs = {}
+    for s in states:
+        for j, x in s.joints:
+            d = np.linalg.norm(seq.joints[s.frame] - x.numpy(), axis=-1)
+            errs.setdefault(j.id, []).append(d)
+    assert len(errs) == 2, "both joints must be established"
+    # each found joint matches a different true joint, within 2.5 px median
+    meds = {jid: np.median(np.stack(v), axis=0) for jid, v in errs.items()}
+    best = {jid: int(np.argmin(m)) for jid, m in meds.items()}
+    assert sorted(best.values()) == [0, 1]
+    assert all(float(meds[jid][k]) < 2.5 for jid, k in best.items())
+
+
+def test_joint_noise_is_axial_for_a_middle_link():
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def params(x):
+        return PartParams(Pose(torch.tensor([[x, 0.0]], dtype=d), torch.zeros(1, dtype=d)),
+                          Shape(one * 10.0, one, one * 4.0, None, one),
+                          GlobalDeformation(0 * one, 0 * one, -one, one), None)
+
+    tr = ArticulatedTracker()
+    tr.parts = [Part(1, None, 0, params(0.0)), Part(2, None, 0, params(80.0)), Part(3, None, 0, params(160.0))]
+    z = torch.zeros(2, dtype=d)
+    tr.joints = [Joint(1, 1, 2, 0, z, z), Joint(2, 2, 3, 0, z, z)]
+    R = torch.eye(2, dtype=d).expand(4, 2, 2)
+    noise, prec, hw = tr._joint_noise(tr.joints[0], R, R)
+    o = tr.options
+    # part 1 has a free end: isotropic; part 2 is a middle link: uncertain along its axis (y)
+    torch.testing.assert_close(noise[0, 0, 0], torch.tensor(2 * (o.joint_noise * 10.0) ** 2, dtype=d))
+    torch.testing.assert_close(noise[0, 1, 1],
+                               torch.tensor((o.joint_noise * 10.0) ** 2 + (o.joint_axial_noise * 10.0) ** 2, dtype=d))
+    assert hw == 10.0 and float(prec[0, 0]) == float(prec[2, 2]) > 0 and float(prec[1, 1]) == 0.0

@@ -46,7 +46,7 @@ from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
 from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
-from .joints import link_point_noise, solve_joint_robust
+from .joints import JointEstimate, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
@@ -100,6 +100,8 @@ class TrackerOptions:
     joint_noise: float = 0.1
     joint_axial_noise: float = 1.0
     joint_axis_prior: float | None = 0.15
+    restart_joint_history: bool = True
+    joint_resplit_noise: float = 0.5
     robust_scale: float = 1.0
     shape_frames: int = 0
     bending_stiffness: float = 0.002
@@ -162,6 +164,8 @@ class Joint:
     frames: list = field(default_factory=list)  # (R_a, c_a, R_b, c_b) per frame since creation
     seen: list = field(default_factory=list)  # per frame: neither part was coasting
     residual: float = float("nan")
+    reestimate: bool = False  # solve again from the frames since a part split
+    before_split: Tensor | None = None  # [p_a; p_b] when it was last set
     side_a: int = 1  # which end zone of part a holds the joint (+1 relocation, -1 fixed)
     side_b: int = -1
 
@@ -659,6 +663,14 @@ class ArticulatedTracker:
                 R_rel = Rp[0].T @ Rz[0]
                 t_rel = Rp[0].T @ (cz[0] - cpz[0])
                 k = 0 if side == "a" else 2
+                if o.restart_joint_history:
+                    # the parent's zone frame need not have moved rigidly with the child
+                    # (its bending zone may hold the next joint): the joint is solved
+                    # again from the frames to come
+                    j.frames.clear()
+                    j.seen.clear()
+                    j.reestimate = j.established
+                    j.before_split = torch.cat([j.p_a, j.p_b])
                 for n, f in enumerate(j.frames):
                     f = list(f)
                     f[k + 1] = f[k + 1] + f[k] @ t_rel
@@ -754,10 +766,44 @@ class ArticulatedTracker:
                 prec[2 * n, 2 * n] = 1.0 / (o.joint_axis_prior * hw) ** 2
         return noise, prec, min(hws)
 
+    def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
+        """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold
+        enough relative rotation (or with ``prior``, the joint's estimate before its part
+        split, at least 3 frames) and fit a joint; None otherwise. Sets ``j.residual``."""
+        o = self.options
+        if len(j.frames) < 3:
+            return None
+        R0 = torch.stack([f[0] for f in j.frames])
+        c0 = torch.stack([f[1] for f in j.frames])
+        R1 = torch.stack([f[2] for f in j.frames])
+        c1 = torch.stack([f[3] for f in j.frames])
+        seen = torch.tensor(j.seen, device=c0.device)
+        rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)[seen] if int(seen.sum()) >= 3 else \
+            matrix_to_angle(R0.transpose(-1, -2) @ R1)
+        spread = float(wrap_angle(rel - rel[0]).abs().max())
+        if spread < o.joint_min_rotation and prior is None:
+            return None
+        noise, prec, _ = self._joint_noise(j, R0, R1)
+        mean = None
+        if prior is not None:
+            old = torch.linalg.inv(prior.P)
+            prec = prec + old
+            mean = torch.linalg.solve(prec, old @ prior.x)
+        rob = solve_joint_robust(R0, c0, R1, c1, noise=noise, prior_precision=prec, prior_mean=mean, mask=seen)
+        # the motion must be consistent with a joint: the residual, measured against each
+        # frame's noise (a middle link may slide along its axis), within joint_max_residual
+        # half-widths for two parts of isotropic joint_noise
+        if float(rob.whitened) * math.sqrt(2.0) * o.joint_noise > o.joint_max_residual:
+            return None
+        j.residual = float(rob.estimate.residual)
+        return rob.estimate
+
     def _update_joints(self, t: int, *, occluded: bool = False) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
         ``occluded``: the caller knows this frame's contour is cut by an occluder: its
-        frames are left out of the joint's solution and no joint is established on it."""
+        frames are left out of the joint's solution and no joint is established on it.
+        A joint whose part split (``Joint.reestimate``) is solved again from the frames
+        since then, once they hold enough rotation; the filter goes on from there."""
         o = self.options
         for j in self.joints:
             pa, pb = self.part(j.a), self.part(j.b)
@@ -767,42 +813,39 @@ class ArticulatedTracker:
             j.seen.append(not (pa.coasting or pb.coasting or occluded))
             hw = float(torch.minimum(pa.params.shape.a0 * pa.params.shape.a1,
                                      pb.params.shape.a0 * pb.params.shape.a1)[0])
-            if not j.established:
-                if len(j.frames) < 3 or occluded:
+            if not j.established or j.reestimate:
+                prior = None
+                if j.reestimate:
+                    # the estimate from before the split, loosely: the new frames correct it
+                    # where they determine the joint
+                    sig2 = (o.joint_resplit_noise * hw) ** 2
+                    prior = GaussianState(j.before_split, torch.eye(4, dtype=ca.dtype, device=ca.device) * sig2)
+                sol = None if occluded else self._solve_history(j, prior)
+                if sol is not None:
+                    j.p_a, j.p_b = sol.p0, sol.p1
+                    P = sol.covariance
+                    j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
+                    if j.established_frame is None:
+                        j.established_frame = t
+                    if j.reestimate:
+                        R0 = torch.stack([f[0] for f in j.frames])
+                        R1 = torch.stack([f[2] for f in j.frames])
+                        rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
+                        j.reestimate = float(wrap_angle(rel - rel[0]).abs().max()) < o.joint_min_rotation
                     continue
-                R0 = torch.stack([f[0] for f in j.frames])
-                c0 = torch.stack([f[1] for f in j.frames])
-                R1 = torch.stack([f[2] for f in j.frames])
-                c1 = torch.stack([f[3] for f in j.frames])
-                rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
-                spread = float(wrap_angle(rel - rel[0]).abs().max())
-                if spread < o.joint_min_rotation:
+                if not j.established:
                     continue
-                noise, prec, hw = self._joint_noise(j, R0, R1)
-                rob = solve_joint_robust(R0, c0, R1, c1, noise=noise, prior_precision=prec,
-                                         mask=torch.tensor(j.seen, device=c0.device))
-                sol, j.residual, whitened = rob.estimate, float(rob.estimate.residual), float(rob.whitened)
-                # the motion must be consistent with a joint: the residual, measured against
-                # each frame's noise (a middle link may slide along its axis), within
-                # joint_max_residual half-widths for two parts of isotropic joint_noise
-                if whitened * math.sqrt(2.0) * o.joint_noise > o.joint_max_residual:
-                    continue
-                j.p_a, j.p_b = sol.p0, sol.p1
-                P = sol.covariance
-                j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
-                j.established_frame = t
-            else:
-                if pa.coasting or pb.coasting:
-                    continue  # a coasting part's pose is a prediction, not a measurement
-                if j.state is None:
-                    sigma2 = (o.joint_noise * hw) ** 2
-                    j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
-                                            torch.eye(4, dtype=ca.dtype, device=ca.device) * sigma2 * 4)
-                H = torch.cat([Ra[0], -Rb[0]], -1)
-                z = cb[0] - ca[0]
-                Rm, _, hw = self._joint_noise(j, Ra[0], Rb[0])
-                Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
-                pred = GaussianState(j.state.x, j.state.P + Q)
-                res = ekf_update(pred, z, None, Rm, H=H)
-                j.state = res.state
-                j.p_a, j.p_b = j.state.x[:2], j.state.x[2:]
+            if pa.coasting or pb.coasting:
+                continue  # a coasting part's pose is a prediction, not a measurement
+            if j.state is None:
+                sigma2 = (o.joint_noise * hw) ** 2
+                j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
+                                        torch.eye(4, dtype=ca.dtype, device=ca.device) * sigma2 * 4)
+            H = torch.cat([Ra[0], -Rb[0]], -1)
+            z = cb[0] - ca[0]
+            Rm, _, hw = self._joint_noise(j, Ra[0], Rb[0])
+            Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
+            pred = GaussianState(j.state.x, j.state.P + Q)
+            res = ekf_update(pred, z, None, Rm, H=H)
+            j.state = res.state
+            j.p_a, j.p_b = j.state.x[:2], j.state.x[2:]
