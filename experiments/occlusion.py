@@ -7,6 +7,11 @@ parts at the end, median joint error over all frames once established
 (occluded ones included), label accuracy on the *visible* object pixels over
 the last quarter and over the occluded frames, and the fraction of occluder
 pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
+
+``--variants`` adds re-renderings of some sequences (same chain, motion and occluder
+path) that the generator does not draw: an occluder whose colour is close to the
+object's (``close``: a third of the way from the object's albedo to the occluder's
+drawn one), a lighter (``light``) and a darker (``dark``) background.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decomposition import _read_png_labels, joint_errors, label_accuracy, write_rows  # noqa: E402
 
-from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
+import dataclasses  # noqa: E402
+
+from torch_artseg.data import random_chain, render_chain, robot_arm_2link  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
@@ -45,10 +52,33 @@ def _run(seq, root: Path) -> dict:
                 fps=round(res.frames_per_second, 2))
 
 
+def variant(seq, kind: str, *, seed: int = 0):
+    """Re-render a chain sequence with a close-coloured occluder or another background."""
+    info = seq.info
+    occs = info["occluders"]
+    bg = info["background"]
+    obj = np.asarray(info["object_rgb"], dtype=np.float64).reshape(-1, 3)[0]
+    if kind == "close":
+        occs = tuple(dataclasses.replace(o, rgb=tuple(float(v) for v in np.clip(obj + (np.asarray(o.rgb) - obj) / 3, 0, 1)))
+                     for o in occs)
+    elif kind in ("light", "dark"):
+        f = 1.6 if kind == "light" else 0.45
+        bg = dataclasses.replace(bg, rgb=tuple(float(v) for v in np.clip(np.asarray(bg.rgb) * f + (0.15 if kind == "light" else 0.0), 0, 1)))
+    else:
+        raise ValueError(f"kind: expected 'close', 'light' or 'dark', got {kind!r}")
+    return render_chain(lengths=seq.lengths, radii=seq.radii, joint_angles=seq.joint_angles,
+                        base_xy=info["base_xy"], base_angle=info["base_angle"],
+                        image_size=seq.image_size, object_rgb=info["object_rgb"], background=bg,
+                        lighting=info["lighting"], shadow=info["shadow"], noise_sigma=info["noise_sigma"],
+                        blur_sigma=info["blur_sigma"], gain_jitter=info["gain_jitter"],
+                        occluder=occs if len(occs) else None, seed=seed, name=f"{seq.name}_{kind}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="experiments/out/occlusion")
+    ap.add_argument("--variants", action="store_true", help="also run the close-colour / light / dark variants")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     cases = [("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), [0, 1]),
@@ -60,6 +90,21 @@ def main(argv=None) -> int:
             for occ in (False, True):
                 seq = make(s, occ)
                 m = _run(seq, Path(args.out) / f"{name}_s{s}_{'occ' if occ else 'clear'}")
+                row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
+            rows.append(row)
+            print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    if args.variants:
+        for name, make, s, kind in [("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), 10, "close"),
+                                    ("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), 0, "close"),
+                                    ("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), 11, "light"),
+                                    ("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), 1, "dark")]:
+            row = dict(sequence=f"{name}_s{s}_{kind}")
+            base = make(s, True)
+            occ_seq = variant(base, kind)
+            base.info["occluders"] = ()  # the same scene without its occluder
+            clear_seq = variant(base, kind)
+            for occ, seq in ((False, clear_seq), (True, occ_seq)):
+                m = _run(seq, Path(args.out) / f"{row['sequence']}_{'occ' if occ else 'clear'}")
                 row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
             rows.append(row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)

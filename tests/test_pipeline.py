@@ -296,7 +296,7 @@ class _ScriptedTracker:
         return PartParams(Pose(t(c), t(ang)), Shape(torch.ones_like(half), t(rad), half, None, torch.full_like(half, 0.3)),
                           GlobalDeformation(torch.zeros_like(half), torch.zeros_like(half), -half / 3, half / 3), None)
 
-    def step(self, points, *, allow_split=True):
+    def step(self, points, *, allow_split=True, occluded=None):
         from torch_artseg.segmentation.tracker import FrameState
 
         torch = self.torch
@@ -370,7 +370,7 @@ def test_tracker_failure_is_an_internal_error(seq, tmp_path, monkeypatch):
     import torch_artseg.pipeline as pipeline
 
     class Failing(_ScriptedTracker):
-        def step(self, points, *, allow_split=True):
+        def step(self, points, *, allow_split=True, occluded=None):
             if self.frame == 0:
                 raise ValueError("diverged")
             return super().step(points)

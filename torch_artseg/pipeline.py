@@ -46,12 +46,13 @@ from .io import (
     atomic_write_bytes,
     draw_overlay,
     extract_contour,
+    points_away_from,
     resample_contour,
     write_png,
 )
-from .io.appearance import ColourModel
+from .io.appearance import OcclusionDetector
+from .io.silhouette import components as silhouette_components
 from .io.results import SUMMARY_VERSION
-from .io.silhouette import largest_component as _largest_component
 from .models.part import PartModel, contour_u_even, part_points
 from .segmentation.labels import capsules, label_pixels
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
@@ -87,9 +88,16 @@ OUTLINE_POINTS = 128
 #: ``SPACING_RANGE`` (about 300 points per contour, never denser than 1 px).
 SPACING_DIVISOR = 300.0
 SPACING_RANGE = (1.0, 3.0)
-#: A silhouette larger than the recent median by this fraction is taken to hold an
-#: occluder too; its pixels of another colour than the object's are then removed.
-AREA_JUMP = 0.08
+#: An occluder in front of the object joins its silhouette. Each frame the silhouette is
+#: tested for pixels of a colour foreign to the object's learnt colour model
+#: (:class:`torch_artseg.io.appearance.OcclusionDetector`, thresholds relative to the
+#: model's spread and to the object's area, with hysteresis); while the test is on, the
+#: foreign pixels are cut out of the silhouette and the tracker is told the frame is
+#: occluded (no split, no joint evidence).
+
+#: Pieces of the object that an occluder cuts off the largest are data too if their area is
+#: at least this fraction of the largest piece's.
+PIECE_FRACTION = 0.05
 
 #: The tracker needs at least this many contour points.
 MIN_CONTOUR_POINTS = 16
@@ -295,6 +303,7 @@ def run_sequence(
     options: TrackerOptions = TrackerOptions(),
     spacing: float | None = None,
     progress: Callable[[int, int], None] | None = None,
+    on_frame: Callable[[int, FrameState, np.ndarray, np.ndarray], None] | None = None,
     segmenter: Segmenter | None = None,
     outline_points: int = OUTLINE_POINTS,
     dtype: torch.dtype = torch.float64,
@@ -319,6 +328,13 @@ def run_sequence(
             (:func:`auto_spacing`), chosen per frame.
         progress: optional ``callback(frame_index, n_frames)`` called after each finished
             frame (``frame_index`` from 0, ``n_frames = len(frames)``).
+        on_frame: optional ``callback(frame_index, state, contour, labels)`` called after
+            each frame's tracker step, before its outputs are written: ``state`` the
+            tracker's :class:`~torch_artseg.segmentation.tracker.FrameState` (its
+            ``weights (B, N)`` assign the contour points to ``state.parts``), ``contour``
+            the ``(N, 2)`` float64 contour points (px) given to the tracker, ``labels``
+            the frame's ``uint8 (H, W)`` part-id image. For callers that build on the
+            segmentation (e.g. :mod:`torch_artseg.pipeline_camera`); default None.
         segmenter: the :class:`~torch_artseg.io.Segmenter` to use (default: a new one with
             default options); ignored when ``masks`` is given.
         outline_points: points per part outline for labels and overlays (default 128).
@@ -351,6 +367,9 @@ def run_sequence(
         raise TypeError(f"options: expected a TrackerOptions, got {type(options).__name__}")
     if progress is not None and not callable(progress):
         raise TypeError(f"progress: expected a callable(frame_index, n_frames), got {type(progress).__name__}")
+    if on_frame is not None and not callable(on_frame):
+        raise TypeError(f"on_frame: expected a callable(frame_index, state, contour, labels), "
+                        f"got {type(on_frame).__name__}")
     if not isinstance(outline_points, int) or outline_points < 8:
         raise ValueError(f"outline_points: expected an int >= 8, got {outline_points!r}")
     n_frames = len(source)
@@ -367,7 +386,7 @@ def run_sequence(
     writer = ResultsWriter(out_dir, image_size=image_size, part_columns=PART_COLUMNS)
     seg = segmenter if segmenter is not None else Segmenter()
     tracker = ArticulatedTracker(options=options, dtype=dtype, device=device)
-    colours, areas, merged = ColourModel(), [], False
+    occlusion, merged = OcclusionDetector(), False
     start = time.perf_counter()
     state: FrameState | None = None
     n_done = 0
@@ -417,21 +436,14 @@ def run_sequence(
                         )
                     if not mask.any():
                         raise InputError(f"no object in frame {label}: its mask is empty")
-                    score = None
+                    score, visible = None, mask
                 else:
                     s = seg.segment(frame, name=label)
-                    mask, score = s.mask, s.score
-                    # an occluder in front of the object joins the silhouette and makes it
-                    # grow: then keep the pixels of the object's colour (learnt so far)
-                    area = float(mask.sum())
-                    usual = float(np.median(areas[-10:])) if len(areas) >= 3 else None
-                    merged = usual is not None and area > (1.0 + AREA_JUMP) * usual
-                    if merged:
-                        kept = colours.object_mask(frame, mask)
-                        if kept.sum() >= 0.2 * mask.sum():
-                            mask = _largest_component(kept)
-                    else:
-                        areas.append(area)
+                    # an occluder in front of the object joins the silhouette: while pixels
+                    # of a colour foreign to the object's (learnt so far) are found in it, cut
+                    # them out, fit the largest remaining piece and label all visible pieces
+                    occ = occlusion.step(frame, s.mask, background=s.background)
+                    mask, visible, score, merged = occ.mask, occ.visible, s.score, occ.occluded
                 # 2. contour
                 if spacing is None:
                     pts = extract_contour(mask, score=score, spacing=1.0)
@@ -440,6 +452,17 @@ def run_sequence(
                         pts = resample_contour(pts, used_spacing)
                 else:
                     pts = extract_contour(mask, score=score, spacing=float(spacing))
+                if merged and occ.foreign.any():
+                    # an occluder may cut the object in pieces: every visible piece's outline
+                    # is data; along the cut the outline follows the occluder's edge, not
+                    # the object's: those points are left out (the parts behind coast)
+                    pieces = [pts] + [extract_contour(p, score=score, spacing=float(used_spacing))
+                                      for p in silhouette_components(visible & ~mask,
+                                                                     min_fraction=PIECE_FRACTION)
+                                      if p.sum() >= PIECE_FRACTION * mask.sum()]
+                    cut = [q[points_away_from(q, occ.foreign)] for q in pieces]
+                    if sum(len(q) for q in cut) >= MIN_CONTOUR_POINTS:
+                        pts = np.concatenate(cut, 0)
                 if len(pts) < MIN_CONTOUR_POINTS:
                     raise InputError(
                         f"the object in frame {label} is too small: its outline has {len(pts)} "
@@ -453,16 +476,18 @@ def run_sequence(
             # is an internal failure, not the user's, and is reported as such.
             try:
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)),
-                                     allow_split=not merged)
+                                     occluded=merged)
                 outlines = _outlines(state, outline_points)
-                labels = label_pixels(mask, capsules(state.params, [p.id for p in state.parts], state.joints),
+                labels = label_pixels(visible, capsules(state.params, [p.id for p in state.parts], state.joints),
                                       fill=masks is None and not merged)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
             if masks is None and not merged:
-                colours.update(frame, labels > 0)
+                occlusion.learn(frame, labels > 0)
+            if on_frame is not None:
+                on_frame(t, state, pts, labels)
             n_done = t + 1
             output.submit(_write_outputs, writer, t, labels, overlay, _part_rows(t, state),
                           _joint_rows(t, state), summary())

@@ -38,3 +38,166 @@ def test_largest_component_opens_thin_rims():
     assert out.dtype == bool
     assert out[10, 10] and not out[35, 20] and not out[1, 36]
     assert not largest_component(np.zeros((5, 5), bool)).any()
+
+
+# ----------------------------------------------------------------------------- foreign colour
+# Synthetic frames made here (independent of the library's renderer): a horizontal
+# cylinder-shaded capsule on a smooth background, optical blur, sensor noise.
+
+import cv2  # noqa: E402
+
+from torch_artseg.io.appearance import ForeignPixels, OcclusionDetector  # noqa: E402
+
+H, W = 120, 200
+
+
+def _scene(rng, *, albedo=(0.85, 0.55, 0.3), bg=(0.15, 0.15, 0.2), light=(-0.4, -0.5), gain=1.0,
+           specular=0.0, occluder=None, occ_rgb=(0.2, 0.7, 0.3), blur=0.8, noise=4 / 255):
+    """``frame uint8 (H, W, 3)``, object mask (pixel centres inside), occluder mask, background."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    cx0, cx1, cy, r = 40.0, 160.0, 60.0, 14.0
+    px = np.clip(xx, cx0, cx1)
+    dy, dx = yy - cy, xx - px
+    d = np.hypot(dx, dy)
+    obj = d < r
+    rho = np.clip(d / r, 0, 1)
+    nz = np.sqrt(1 - rho ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nx, ny = np.where(d > 0, dx / d, 0) * rho, np.where(d > 0, dy / d, 0) * rho
+    lx, ly = light
+    lz = np.sqrt(max(1 - lx * lx - ly * ly, 0.05))
+    ndl = np.maximum(nx * lx + ny * ly + nz * lz, 0)
+    col = np.asarray(albedo)[None, None] * (0.3 + 0.7 * ndl)[..., None]
+    if specular:
+        hv = np.array([lx, ly, lz + 1.0]) / np.linalg.norm([lx, ly, lz + 1.0])
+        col = col + specular * np.maximum(nx * hv[0] + ny * hv[1] + nz * hv[2], 0)[..., None] ** 20
+    back = np.asarray(bg)[None, None] * (0.9 + 0.2 * xx / W)[..., None] * np.ones((H, W, 1))
+    img = np.where(obj[..., None], col, back)
+    occ = np.zeros((H, W), bool)
+    if occluder is not None:
+        ox, oy, a, b = occluder
+        occ = ((xx - ox) / a) ** 2 + ((yy - oy) / b) ** 2 < 1
+        img[occ] = np.asarray(occ_rgb)
+    img = cv2.GaussianBlur(img, (0, 0), blur) * gain + rng.normal(0, noise, img.shape)
+    frame = np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
+    return frame, obj, occ, back
+
+
+def _silhouette(obj, occ):
+    return obj | occ
+
+
+def _learnt(rng, **kw):
+    det = OcclusionDetector()
+    for g in (0.99, 1.0, 1.01):
+        frame, obj, _, _ = _scene(rng, gain=g, **kw)
+        assert det.learn(frame, obj)
+    return det
+
+
+def test_foreign_blob_switches_on_and_off_again():
+    rng = np.random.default_rng(1)
+    det = _learnt(rng)
+    flags, fractions, leaks, front = [], [], [], []
+    # an occluder (another colour) crosses the object from below and leaves
+    path = [None, None, (100, 130), (100, 105), (100, 80), (100, 70), (100, 60), (100, 50), (100, 40),
+            (100, 15), (100, -15), None, None, None]
+    for pos in path:
+        frame, obj, occ, back = _scene(rng, occluder=None if pos is None else (pos[0], pos[1], 18, 12))
+        sil = _silhouette(obj, occ)
+        st = det.step(frame, sil, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+        flags.append(st.occluded)
+        fractions.append(st.fraction)
+        front.append(bool((occ & obj).sum() > 20))
+        if occ.any() and (occ & obj).any():
+            leaks.append(float((st.visible & occ).sum()) / occ.sum())
+            assert (st.visible & obj & ~occ).sum() > 0.9 * (obj & ~occ).sum()
+        det.learn(frame, st.visible)  # does nothing while the flag is on
+    assert sum(front) >= 3
+    assert not any(flags[:4]), (flags, fractions)  # off before it touches the object
+    assert all(f for f, o in zip(flags, front) if o), (flags, fractions)  # on while in front of it
+    assert flags[-1] is False and flags[-2] is False, (flags, fractions)  # off once it has gone
+    assert max(leaks) < 0.02, leaks  # the occluder's pixels are cut out of the silhouette
+
+
+def test_no_switch_on_for_shading_highlights_noise_and_rims():
+    # the lighting direction (so the shading and the highlight move), brightness gain, noise
+    # and blur vary from frame to frame, on dark and bright backgrounds (rims of mixed
+    # colours): never foreign
+    for albedo, bg, spec in (((0.85, 0.55, 0.3), (0.15, 0.15, 0.2), 0.3), ((0.1, 0.09, 0.06), (0.84, 0.83, 0.89), 0.06),
+                             ((0.5, 0.5, 0.5), (0.3, 0.3, 0.3), 0.0)):
+        rng = np.random.default_rng(2)
+        det = _learnt(rng, albedo=albedo, bg=bg, specular=spec)
+        for k in range(12):
+            light = (0.5 * np.cos(0.5 * k), 0.5 * np.sin(0.5 * k))
+            frame, obj, _, back = _scene(rng, albedo=albedo, bg=bg, light=light, gain=rng.uniform(0.97, 1.03),
+                                         specular=spec, blur=rng.uniform(0.4, 1.0),
+                                         noise=rng.uniform(2, 6) / 255)
+            # the silhouette a segmenter gives is a little wider than the object (blurred rim)
+            sil = cv2.dilate(obj.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+            st = det.step(frame, sil, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+            assert not st.occluded and st.fraction < det.on_fraction, (albedo, k, st.fraction)
+            assert (st.mask == sil).all() and (st.visible == sil).all()
+            det.learn(frame, sil)
+
+
+def test_close_colour_occluder_is_found_and_cut_out():
+    rng = np.random.default_rng(3)
+    det = _learnt(rng)
+    # an orange object, a red-brown occluder (0.3 from it in RGB)
+    frame, obj, occ, back = _scene(rng, occluder=(100, 70, 20, 13), occ_rgb=(0.75, 0.3, 0.2))
+    st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+    assert st.occluded
+    assert (st.mask & occ).sum() < 0.02 * occ.sum()
+
+
+def test_occluder_beside_the_object_is_dropped_without_flag():
+    rng = np.random.default_rng(4)
+    det = _learnt(rng)
+    frame, obj, occ, back = _scene(rng, occluder=(100, 105, 20, 10))  # below it, not touching
+    assert not (cv2.dilate(occ.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & obj).any()
+    st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+    assert not st.occluded
+    assert not (st.mask & occ).any() and (st.mask & obj).sum() == obj.sum()
+
+
+def test_occluder_cutting_the_object_in_two_keeps_both_pieces_visible():
+    rng = np.random.default_rng(5)
+    det = _learnt(rng)
+    frame, obj, occ, back = _scene(rng, occluder=(90, 60, 10, 30))  # a band across the object
+    st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+    assert st.occluded
+    left, right = obj & ~occ & (np.arange(W) < 80)[None], obj & ~occ & (np.arange(W) > 100)[None]
+    assert (st.mask & right).sum() > 0.9 * right.sum()  # the larger piece is the contour's
+    assert (st.mask & left).sum() == 0
+    assert (st.visible & left).sum() > 0.9 * left.sum()  # the other one is still labelled
+    assert not (st.visible & occ).any()
+
+
+def test_foreign_before_learning_and_shapes():
+    cm = ColourModel()
+    frame = np.zeros((10, 12, 3), np.uint8)
+    mask = np.ones((10, 12), bool)
+    fp = cm.foreign(frame, mask)
+    assert isinstance(fp, ForeignPixels) and fp.fraction == 0.0 and not fp.pixels.any()
+    with pytest.raises(RuntimeError):
+        cm.distance2(np.zeros((3, 3)))
+    with pytest.raises(ValueError):
+        cm.foreign(frame, np.ones((9, 12), bool))
+    with pytest.raises(ValueError):
+        cm.update(frame[..., 0], mask)
+
+
+@pytest.mark.parametrize("kw", [dict(threshold=0.0), dict(band=-1.0), dict(min_blob=1.0), dict(reach=-1.0),
+                                dict(min_pixels=2)])
+def test_colour_model_rejects_bad_options(kw):
+    with pytest.raises(ValueError):
+        ColourModel(**kw)
+
+
+@pytest.mark.parametrize("kw", [dict(on_fraction=0.0), dict(off_fraction=0.5), dict(hold=0), dict(min_kept=2.0)])
+def test_detector_rejects_bad_options(kw):
+    with pytest.raises(ValueError):
+        OcclusionDetector(**kw)
+    with pytest.raises(TypeError):
+        OcclusionDetector(colours="red")

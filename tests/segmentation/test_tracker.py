@@ -173,3 +173,12 @@ def test_joint_noise_is_axial_for_a_middle_link():
     torch.testing.assert_close(noise[0, 1, 1],
                                torch.tensor((o.joint_noise * 10.0) ** 2 + (o.joint_axial_noise * 10.0) ** 2, dtype=d))
     assert hw == 10.0 and float(prec[0, 0]) == float(prec[2, 2]) > 0 and float(prec[1, 1]) == 0.0
+
+
+def test_near_gap_marks_the_points_next_to_a_gap():
+    t = torch.linspace(0, 2 * np.pi, 201, dtype=torch.float64)[:-1]
+    ring = torch.stack([50 * torch.cos(t), 20 * torch.sin(t)], -1)
+    assert ArticulatedTracker._near_gap(ring) is None  # a whole contour has no gap
+    cut = torch.cat([ring[:80], ring[120:]])  # 40 points hidden
+    near = ArticulatedTracker._near_gap(cut)(3.0)
+    assert bool(near[79]) and bool(near[80]) and not bool(near[40]) and not bool(near[0])

@@ -10,6 +10,7 @@ from .contours import (
     contour_normals,
     contour_tangent_angles,
     extract_contour,
+    points_away_from,
     resample_contour,
     signed_area,
 )
@@ -51,6 +52,7 @@ __all__ = [
     "foreground_score",
     # contours
     "extract_contour",
+    "points_away_from",
     "resample_contour",
     "signed_area",
     "contour_normals",

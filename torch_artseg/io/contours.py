@@ -26,6 +26,7 @@ __all__ = [
     "signed_area",
     "contour_normals",
     "contour_tangent_angles",
+    "points_away_from",
 ]
 
 
@@ -261,3 +262,36 @@ def extract_contour(
     pts[:, 0] += x0
     pts[:, 1] += y0
     return pts
+
+
+def points_away_from(points: np.ndarray, region: np.ndarray, *, distance: float = 2.0) -> np.ndarray:
+    """Which contour points lie farther than ``distance`` px from every pixel of ``region``.
+
+    Where an occluder is cut out of a silhouette, the silhouette's outline follows the
+    occluder's edge for a while: those points are the occluder's, not the object's, and
+    must exert no force on the models (the contour is missing there). ``distance`` is a
+    tolerance of the pixel grid (the outline lies half a pixel off the cut pixels, and the
+    cut is opened by a pixel), not a size.
+
+    Args:
+        points: ``(N, 2)`` float ``(x, y)`` pixel coordinates.
+        region: ``bool (H, W)`` pixels (e.g. the occluder's).
+        distance: px, > 0 (default 2.0).
+
+    Returns:
+        ``bool (N,)``: True where the point is farther than ``distance`` from ``region``
+        (all True for an empty region).
+    """
+    p = _as_points(points)
+    r = np.asarray(region)
+    if r.ndim != 2:
+        raise ValueError(f"region: expected a (H, W) mask, got shape {r.shape}")
+    if not distance > 0:
+        raise ValueError(f"distance: expected > 0, got {distance}")
+    if not r.any():
+        return np.ones(len(p), dtype=bool)
+    dist = cv2.distanceTransform(np.where(r, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
+    h, w = r.shape
+    xi = np.clip(np.rint(p[:, 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(p[:, 1]).astype(int), 0, h - 1)
+    return dist[yi, xi] > distance

@@ -37,7 +37,8 @@ import numpy as np
 
 from .frames import InputError
 
-__all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score", "largest_component"]
+__all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score", "largest_component",
+           "components"]
 
 _N_FINE = 20000  # pixels of the regular subgrid used for statistics and the first fit
 _N_FIT = 3000
@@ -615,3 +616,24 @@ def largest_component(mask: np.ndarray, *, open_px: int = 1) -> np.ndarray:
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
     kept, _ = _keep_components(m, 1.0)
     return kept.astype(bool)
+
+
+def components(mask: np.ndarray, *, min_fraction: float = 0.05) -> list[np.ndarray]:
+    """The 8-connected components of ``mask (H, W)`` whose area is at least
+    ``min_fraction`` of the largest one's, largest first (e.g. the pieces of an object that
+    an occluder cuts in two).
+
+    Returns:
+        a list of ``bool (H, W)`` masks; empty for an empty mask.
+    """
+    if not 0.0 <= min_fraction <= 1.0:
+        raise ValueError(f"min_fraction: expected a value in [0, 1], got {min_fraction}")
+    m = (np.asarray(mask) != 0).astype(np.uint8)
+    if m.ndim != 2:
+        raise ValueError(f"mask: expected shape (H, W), got {m.shape}")
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return []
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas)
+    return [lab == (k + 1) for k in order if areas[k] >= min_fraction * areas[order[0]]]

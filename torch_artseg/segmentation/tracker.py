@@ -388,14 +388,19 @@ class ArticulatedTracker:
         return weights
 
     # ------------------------------------------------------------------ public
-    def step(self, points: Tensor, *, allow_split: bool = True) -> FrameState:
+    def step(self, points: Tensor, *, allow_split: bool = True, occluded: bool | None = None) -> FrameState:
         """Process the next frame's contour.
 
         Args:
-            points: ``(N, 2)`` ordered closed contour of the object (pixels), N >= 16.
-            allow_split: False when the caller knows the contour is cut by an occluder
-                (its corners are not the object's kinks): no part is split in this frame, and
+            points: ``(N, 2)`` ordered closed contour of the object (pixels), N >= 16. It may
+                have gaps (consecutive points more than 4 median spacings apart: contour
+                hidden by an occluder and left out); the data next to a gap are not taken
+                for kinks.
+            allow_split: False: no part is split in this frame (e.g. a contour cut by an
+                occluder whose corners are not the object's kinks).
+            occluded: the caller knows an occluder hides part of the object in this frame:
                 its part poses neither establish a joint nor enter a joint's solution.
+                Default: ``not allow_split``.
 
         Returns:
             :class:`FrameState`.
@@ -418,13 +423,15 @@ class ArticulatedTracker:
         model, weights, rms = self._fit(points, init, ids, accept=accept)
         self._store(model, rms)
         self._filter(init)
+        if occluded is None:
+            occluded = not allow_split
         split = self._monitor(points, model, weights, t) if allow_split else None
         if split is not None:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
             model, weights, rms = self._fit(points, init, ids)
             self._store(model, rms, record=False)
-        self._update_joints(t, occluded=not allow_split)
+        self._update_joints(t, occluded=bool(occluded))
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
@@ -530,6 +537,7 @@ class ArticulatedTracker:
             sm = model.sample(o.n_samples, with_normals=False, even=True)
             corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points, search="vertex")
         best = None
+        gap = self._near_gap(points)
         for i, part in enumerate(self.parts):
             p = part.params
             hw = float(p.shape.a0[0] * p.shape.a1[0])
@@ -541,6 +549,8 @@ class ArticulatedTracker:
             my = torch.lerp(sm.model_y[i][i0], sm.model_y[i][torch.remainder(i0 + 1, o.n_samples)], f)
             # the corner at a known joint is not a new kink: ignore the data around it
             wi = weights[i].clone()
+            if gap is not None:
+                wi = wi.masked_fill(gap(o.thresholds.kink_window * hw), 0.0)
             reach = (o.thresholds.kink_window + o.overlap + 1.0) * hw
             for j in self.joints:
                 if part.id in (j.a, j.b):
@@ -575,6 +585,26 @@ class ArticulatedTracker:
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    @staticmethod
+    def _near_gap(points: Tensor):
+        """None for a contour without gaps, else ``f(reach) -> (N,) bool``: the points within
+        ``reach`` px (along the contour) of a gap, where its turning is meaningless."""
+        d = (points.roll(-1, 0) - points).norm(dim=-1)  # d[i]: from point i to i + 1
+        spacing = float(d.median())
+        ends = torch.nonzero(d > 4.0 * spacing).flatten()
+        if ends.numel() == 0:
+            return None
+        N = points.shape[0]
+
+        def near(reach: float) -> Tensor:
+            k = int(math.ceil(reach / max(spacing, 1e-9))) + 1
+            idx = torch.arange(-k + 1, k + 1, device=points.device)
+            out = torch.zeros(N, dtype=torch.bool, device=points.device)
+            out[torch.remainder(ends[:, None] + idx[None, :], N).flatten()] = True
+            return out
+
+        return near
 
     def _near_joint(self, part: Part, kink_y: float, dist: float) -> bool:
         """Whether a kink at model ``y = kink_y`` of ``part`` lies within ``dist`` (px,

@@ -1,0 +1,57 @@
+"""End to end: an occluder of another colour crosses a 3-link chain after its parts have
+split; its pixels must not be labelled as a part and the parts must hold."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from torch_artseg.data import chain_vertices, render_chain
+from torch_artseg.data.synthetic import Background, Lighting, Occluder
+from torch_artseg.pipeline import run_sequence
+
+T = 36
+
+
+def _ramp(t0, t1):
+    u = np.clip((np.arange(T) - t0) / (t1 - t0), 0, 1)
+    return u * u * (3 - 2 * u)
+
+
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory):
+    torch.set_num_threads(1)
+    q = np.stack([np.radians(60) * _ramp(3, 12), np.radians(-55) * _ramp(5, 14)], 1)
+    lengths, radii = np.array([70.0, 60.0, 55.0]), np.array([12.0, 10.0, 9.0])
+    base, angle = np.array([60.0, 150.0]), -0.3
+    verts = chain_vertices(lengths, q, np.broadcast_to(base, (T, 2)), np.full(T, angle))
+    a, b = verts[26, 1], verts[26, 2]  # the middle link, at the occluder's middle frame
+    mid = a + 0.5 * (b - a)
+    across = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
+    occ = Occluder(start_frame=19, end_frame=33, start_xy=tuple(mid - 45 * across),
+                   end_xy=tuple(mid + 45 * across), size=(18.0, 12.0), rgb=(0.2, 0.7, 0.3))
+    seq = render_chain(lengths=lengths, radii=radii, joint_angles=q, base_xy=base, base_angle=angle,
+                       object_rgb=(0.85, 0.55, 0.3), background=Background(rgb=(0.15, 0.15, 0.2), gradient=0.1),
+                       lighting=Lighting(specular=0.15), noise_sigma=4 / 255, blur_sigma=0.6,
+                       occluder=occ, seed=0)
+    out = tmp_path_factory.mktemp("occluded")
+    res = run_sequence(seq.frames, out)
+    labels = np.stack([cv2.imread(str(out / "labels" / f"{t:04d}.png"), cv2.IMREAD_UNCHANGED) for t in range(T)])
+    return seq, res.summary, labels
+
+
+def test_occluder_is_not_labelled(occluded):
+    seq, _, labels = occluded
+    hidden_frames = np.flatnonzero(seq.occluder.reshape(T, -1).any(-1))
+    assert len(hidden_frames) >= 10
+    assert (labels[seq.occluder] != 0).mean() < 0.01
+    # the object's visible pixels keep their labels meanwhile
+    vis = seq.labels[hidden_frames] > 0
+    assert (labels[hidden_frames][vis] != 0).mean() > 0.9
+
+
+def test_parts_hold_through_the_occlusion(occluded):
+    seq, summary, _ = occluded
+    assert len(summary["parts"]) == seq.n_links == 3
+    assert len(summary["joints"]) == 2
+    assert all(s["frame"] < 19 for s in summary["splits"])  # no split while it is in front
