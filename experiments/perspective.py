@@ -20,6 +20,11 @@ The projected-3D path knows the camera (K and extrinsics) and the motion plane
     the true joint's projection, and the SCoRE residual (mm or px).
 (c) ``c_pipeline``: the planar 2D active decomposition (:func:`torch_artseg.pipeline.run_sequence`,
     silhouettes given) on 40-frame sequences: parts found and joint errors.
+(d) ``d_camera``: the library's perspective path (:func:`torch_artseg.pipeline_camera.run_sequence_camera`:
+    only K is given, the motion plane is estimated, no ground-truth labels) next to the 2D
+    pipeline on the same 40 frames and the same silhouettes (the rendered masks): parts found,
+    joint median / max pixel errors, the estimated plane tilt. ``--only-camera`` runs (d) alone
+    (written to ``perspective_camera.csv`` unless ``--out`` is given).
 
 Writes ``experiments/out/perspective.csv`` (long format:
 ``section,sequence,tilt_deg,method,metric,value``) and prints the rows.
@@ -337,6 +342,68 @@ def run_pipeline(seq: Sequence3D, rows: list[dict], *, verbose: bool = True) -> 
         _print(rows[first:])
 
 
+def _joint_errors(seq: Sequence3D, jrows: list[dict]) -> dict[int, torch.Tensor]:
+    """Per true joint (0-based): pixel errors of the found joint matched to it (greedy by
+    mean error, one to one)."""
+    by_joint: dict[int, list[tuple[int, float, float]]] = {}
+    for r in jrows:
+        by_joint.setdefault(int(r["joint"]), []).append((int(r["frame"]), float(r["x"]), float(r["y"])))
+    cand = []
+    for jid, pts in by_joint.items():
+        f = torch.tensor([p[0] for p in pts])
+        xy = torch.tensor([[p[1], p[2]] for p in pts], dtype=F64)
+        for k in range(seq.n_links - 1):
+            e = (xy - seq.joints_px[f, k]).norm(dim=-1)
+            cand.append((float(e.mean()), jid, k, e))
+    out: dict[int, torch.Tensor] = {}
+    used = set()
+    for _, jid, k, e in sorted(cand, key=lambda c: c[0]):
+        if jid in used or k in out:
+            continue
+        used.add(jid)
+        out[k] = e
+    return out
+
+
+def run_camera_pipeline(seq: Sequence3D, rows: list[dict], *, verbose: bool = True) -> None:
+    """(d) the library's perspective path (:func:`torch_artseg.pipeline_camera.run_sequence_camera`,
+    the user gives only K; the motion plane is estimated) next to the planar 2D pipeline, on the
+    same rendered frames with the same silhouettes (the ground-truth masks ``labels > 0``; the
+    segmentation into parts is the library's own): part count and joint errors."""
+    from torch_artseg.geometry.projection import PerspectiveCamera
+    from torch_artseg.pipeline_camera import run_sequence_camera
+
+    tilt = round(math.degrees(seq.tilt))
+    first = len(rows)
+    frames, masks = seq.frames.numpy(), list(seq.labels.numpy() > 0)
+
+    def add(method, metric, value):
+        rows.append(dict(section="d_camera", sequence=seq.name, tilt_deg=tilt, method=method,
+                         metric=metric, value=float(value)))
+
+    for method in ("2d_pipeline", "camera_pipeline"):
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.time()
+            if method == "2d_pipeline":
+                res = run_sequence_2d(frames, d, masks=masks)
+            else:
+                res = run_sequence_camera(frames, d, camera=PerspectiveCamera(seq.camera.K.clone()), masks=masks)
+            secs = time.time() - t0
+            with open(Path(d) / "joints.csv", newline="") as fh:
+                jrows = list(csv.DictReader(fh))
+        add(method, "true_parts", seq.n_links)
+        add(method, "parts", len(res.summary["parts"]))
+        add(method, "joints_found", len(res.summary["joints"]))
+        for k, e in sorted(_joint_errors(seq, jrows).items()):
+            add(method, f"joint{k + 1}_err_px_median", e.median())
+            add(method, f"joint{k + 1}_err_px_max", e.max())
+        if method == "camera_pipeline":
+            add(method, "plane_tilt_deg", math.degrees(res.plane.tilt))
+        add(method, "seconds", secs)
+    if verbose:
+        _print(rows[first:])
+
+
 def _print(rows: list[dict]) -> None:
     for r in rows:
         print(f"{r['section']:10s} {r['sequence']:22s} {r['tilt_deg']:3d} {r['method']:12s} "
@@ -350,14 +417,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pipeline-frames", type=int, default=40,
                     help="frames of the sequences given to the 2D pipeline (0: skip section c)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--camera-frames", type=int, default=40,
+                    help="frames of the sequences given to the perspective library path (0: skip section d)")
+    ap.add_argument("--only-camera", action="store_true", help="run section d only")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "out" / "perspective.csv")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    if args.only_camera and args.out == Path(__file__).parent / "out" / "perspective.csv":
+        args.out = Path(__file__).parent / "out" / "perspective_camera.csv"
     torch.set_num_threads(args.threads)
     rows: list[dict] = []
     for seed in args.seeds:
         for tilt in (0.0, 30.0):
             for make in (finger_3link_3d, lambda **kw: chain_3d(2, **kw)):
+                if args.camera_frames:
+                    seq = make(frames=args.camera_frames, tilt=math.radians(tilt), seed=seed)
+                    run_camera_pipeline(dataclasses.replace(seq, name=f"{seq.name}_s{seed}"), rows)
+                if args.only_camera:
+                    continue
                 seq = make(frames=args.frames, tilt=math.radians(tilt), seed=seed)
                 seq = dataclasses.replace(seq, name=f"{seq.name}_s{seed}")
                 run_sequence(seq, rows)

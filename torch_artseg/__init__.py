@@ -21,4 +21,14 @@ __version__ = "0.1.0"
 __all__ = [
     "piecewise_bend", "PartModel", "PartParams", "fuzzy_weights", "DataForceLoss",
     "PhysicsOptimizer", "fit_part", "FitResult", "solve_joint", "JointSolution",
+    "run_sequence_camera", "CameraOptions",
 ]
+
+
+def __getattr__(name: str):
+    # the perspective-camera runner pulls in the image I/O (OpenCV): imported on first use
+    if name in ("run_sequence_camera", "CameraOptions"):
+        from . import pipeline_camera
+
+        return getattr(pipeline_camera, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

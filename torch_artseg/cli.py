@@ -3,6 +3,7 @@
 ::
 
     artseg fit INPUT --out DIR [--masks DIR] [--max-parts N] [--quiet] [--debug]
+               [--camera orthographic|perspective --intrinsics K.json]
     artseg demo [--out DIR] [--sequence arm|finger|rod] [--seed S] [--frames T]
 
 ``fit`` runs active part decomposition on a folder of frames or a video and writes the
@@ -33,6 +34,7 @@ __all__ = ["main", "build_parser"]
 
 PROG = "artseg"
 SEQUENCES = ("arm", "finger", "rod")
+CAMERAS = ("orthographic", "perspective")
 
 
 class _UsageError(Exception):
@@ -113,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--masks", metavar="DIR", default=None,
                      help="folder of silhouette masks, one per frame (nonzero = object); "
                           "default: separate the object from the background automatically")
+    fit.add_argument("--camera", choices=CAMERAS, default="orthographic",
+                     help="orthographic (default): the planar 2D path, the motion plane parallel to "
+                          "the image; perspective: a calibrated pinhole camera (needs --intrinsics): "
+                          "the parts are lifted to 3D on an estimated motion plane and the joints "
+                          "solved in 3D (joints.csv gets a z column: the camera depth)")
+    fit.add_argument("--intrinsics", metavar="FILE.json", default=None,
+                     help="pinhole intrinsics K for --camera perspective: a JSON 3x3 list "
+                          "[[fx, s, cx], [0, fy, cy], [0, 0, 1]] (pixels) or {\"K\": [...]}")
     demo = sub.add_parser(
         "demo", parents=[common, tuning], help="run on a built-in synthetic sequence",
         description="Render a synthetic articulated sequence into DIR/frames, fit it into DIR, "
@@ -257,19 +267,70 @@ def _cmd_fit3d(args) -> int:
     return 0
 
 
+def _perspective_camera(args):
+    """The :class:`PerspectiveCamera` of ``--intrinsics`` (a usage error if missing or bad)."""
+    import torch
+
+    from .geometry.projection import PerspectiveCamera, load_intrinsics
+
+    if args.intrinsics is None:
+        raise _UsageError("--camera perspective needs --intrinsics FILE.json (K as a 3x3 list)")
+    try:
+        K = load_intrinsics(args.intrinsics)
+    except FileNotFoundError:
+        raise _UsageError(f"--intrinsics: '{args.intrinsics}' does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _UsageError(f"--intrinsics: cannot read '{args.intrinsics}': {exc}") from None
+    except ValueError as exc:
+        raise _UsageError(f"--intrinsics: {exc}") from None
+    det = float(torch.linalg.det(K))
+    if not math.isfinite(det) or abs(det) <= 1e-12 * float(K.abs().max()) ** 2:
+        raise _UsageError(f"--intrinsics: K is not invertible (det = {det:.3g})")
+    return PerspectiveCamera(K)
+
+
+def _run_camera(frames, out: Path, args, camera, masks=None):
+    from tqdm import tqdm
+
+    from .pipeline_camera import CameraOptions, run_sequence_camera
+
+    bar = tqdm(total=2 * len(frames), unit="step", desc=PROG, file=sys.stderr,
+               disable=args.quiet, leave=False, dynamic_ncols=True)
+    try:
+        return run_sequence_camera(frames, out, camera=camera, masks=masks,
+                                   options=CameraOptions(tracker=_options(args)), spacing=args.spacing,
+                                   progress=lambda i, n: bar.update(1))
+    finally:
+        bar.close()
+
+
 def _cmd_fit(args) -> int:
     from .io import open_frames, open_masks
 
+    camera = None
+    if getattr(args, "camera", "orthographic") == "perspective":
+        camera = _perspective_camera(args)
+    elif getattr(args, "intrinsics", None) is not None:
+        raise _UsageError("--intrinsics applies to --camera perspective only")
     if _is_point_cloud_input(args.input):
+        if camera is not None:
+            raise _UsageError("--camera perspective applies to image frames, not to point clouds")
         return _cmd_fit3d(args)
     frames = open_frames(args.input)
     masks = None
     if args.masks is not None:
         masks = open_masks(args.masks, expected_count=len(frames), image_size=frames.image_size)
     out = Path(args.out)
-    result = _run(frames, out, args, masks=masks)
+    if camera is not None:
+        result = _run_camera(frames, out, args, camera, masks=masks)
+    else:
+        result = _run(frames, out, args, masks=masks)
     if not args.quiet:
         _print_summary(result, out)
+        if camera is not None:
+            pl = result.summary["camera"]["plane"]
+            print(f"  camera: perspective; motion plane {pl['source']}, tilted {pl['tilt_deg']:.1f} deg "
+                  "from the optical axis; joints.csv z = camera depth")
     return 0
 
 
