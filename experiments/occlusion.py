@@ -5,8 +5,9 @@ Each sequence is run twice, without and with the occluder (same chain, same
 motion, same seed), and the metrics are written side by side:
 parts at the end, median joint error over all frames once established
 (occluded ones included), label accuracy on the *visible* object pixels over
-the last quarter and over the occluded frames, and the fraction of occluder
-pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
+the last quarter and over the occluded frames (for the clear run: the same frames
+and the pixels visible in the occluded run, like for like), and the fraction of
+occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
 
 ``--variants`` adds re-renderings of some sequences (same chain, motion and occluder
 path) that the generator does not draw: an occluder whose colour is close to the
@@ -34,7 +35,10 @@ from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
 
-def _run(seq, root: Path) -> dict:
+def _run(seq, root: Path, *, like=None) -> dict:
+    """Metrics of one run. ``like``: the occluded version of a clear ``seq``: its label
+    accuracy on the occluded frames is then measured on the same frames and the same
+    (visible there) pixels, for a like-for-like comparison."""
     write_synthetic_frames(seq, root / "frames")
     res = run_sequence(open_frames(root / "frames"), root / "result")
     out = root / "result"
@@ -42,8 +46,10 @@ def _run(seq, root: Path) -> dict:
     T = seq.frames.shape[0]
     labels = _read_png_labels(out / "labels", T)
     q = slice(T - T // 4, T)
-    occ_frames = np.nonzero(seq.occluder.reshape(T, -1).any(-1))[0]
-    acc_occ = label_accuracy(seq.labels[occ_frames], labels[occ_frames]) if len(occ_frames) else float("nan")
+    ref = seq if like is None else like
+    occ_frames = np.nonzero(ref.occluder.reshape(T, -1).any(-1))[0]
+    truth = np.where(ref.labels[occ_frames] > 0, seq.labels[occ_frames], 0)
+    acc_occ = label_accuracy(truth, labels[occ_frames]) if len(occ_frames) else float("nan")
     occ_px = seq.occluder & (seq.labels_full == 0) | (seq.occluder & (seq.labels == 0))
     leak = float((labels[occ_px] != 0).mean()) if occ_px.any() else float("nan")
     return dict(parts=len(summary["parts"]), joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
@@ -87,9 +93,11 @@ def main(argv=None) -> int:
     for name, make, seeds in cases:
         for s in (seeds[:1] if args.quick else seeds):
             row = dict(sequence=f"{name}_s{s}")
+            occluded = make(s, True)
             for occ in (False, True):
-                seq = make(s, occ)
-                m = _run(seq, Path(args.out) / f"{name}_s{s}_{'occ' if occ else 'clear'}")
+                seq = occluded if occ else make(s, False)
+                m = _run(seq, Path(args.out) / f"{name}_s{s}_{'occ' if occ else 'clear'}",
+                         like=None if occ else occluded)
                 row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
             rows.append(row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
@@ -104,7 +112,8 @@ def main(argv=None) -> int:
             base.info["occluders"] = ()  # the same scene without its occluder
             clear_seq = variant(base, kind)
             for occ, seq in ((False, clear_seq), (True, occ_seq)):
-                m = _run(seq, Path(args.out) / f"{row['sequence']}_{'occ' if occ else 'clear'}")
+                m = _run(seq, Path(args.out) / f"{row['sequence']}_{'occ' if occ else 'clear'}",
+                         like=None if occ else occ_seq)
                 row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
             rows.append(row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
