@@ -17,7 +17,8 @@ against the ground truth:
 - fps: frames per second of the whole run (I/O included).
 
 Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
-runs a small subset. Figures like the paper's Fig. 5 are the overlay images
+runs a small subset; ``--heldout`` runs seeds never used while developing the tracker
+(``experiments/out/decomposition_heldout.csv``). Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
 """
 
@@ -105,16 +106,32 @@ def sequences(quick: bool):
         yield f"rod_s{s}", elastic_rod(seed=s)
 
 
+def heldout_sequences():
+    """Seeds never looked at while the tracker was developed (a generalisation check)."""
+    for s in (4, 5):
+        yield f"arm_s{s}", robot_arm_2link(seed=s)
+    for s in (4, 5, 6):
+        yield f"finger_s{s}", finger_3link(seed=s)
+    for s in (13, 14):
+        yield f"chain2_s{s}", random_chain(2, seed=s)
+    for s in (13, 14, 15):
+        yield f"chain3_s{s}", random_chain(3, seed=s)
+    for s in (2, 3, 4, 5):
+        yield f"rod_s{s}", elastic_rod(seed=s)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="experiments/out/decomposition")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--heldout", action="store_true",
+                    help="run the held-out seeds instead (writes experiments/out/decomposition_heldout.csv)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
-    for name, seq in sequences(args.quick):
+    for name, seq in (heldout_sequences() if args.heldout else sequences(args.quick)):
         run_dir = root / name
         frames_dir = run_dir / "frames"
         write_synthetic_frames(seq, frames_dir)
@@ -134,7 +151,8 @@ def main(argv=None) -> int:
                    fps=round(res.frames_per_second, 2))
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    path = Path("experiments/out/decomposition.csv") if args.out == ap.get_default("out") else root / "decomposition.csv"
+    stem = "decomposition_heldout" if args.heldout else "decomposition"
+    path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
 
