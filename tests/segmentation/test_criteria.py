@@ -69,3 +69,26 @@ def test_turning_rejects_bad_input():
         contour_turning(torch.zeros(5, 2, dtype=torch.float64), 1.0)
     with pytest.raises(ValueError):
         contour_turning(torch.zeros(20, 3, dtype=torch.float64), 1.0)
+
+
+def test_kink_on_one_side_only_is_no_kink_with_sides():
+    # a straight bar whose top edge has a ragged stretch (a noisy, shaded side): one side
+    # turns, the other does not; a real bend turns both sides
+    hw = 8.0
+    top = [(x, hw + (2.5 if x == 10 else 0.0)) for x in range(-60, 61, 2)]
+    bottom = [(x, -hw) for x in range(60, -61, -2)]
+    bar = _polyline(top + bottom)
+    y, side = bar[:, 0], bar[:, 1] > 0
+    t1, _ = kink_strength(bar, y, b1=-30.0, b2=30.0, half_length=60.0, half_width=hw)
+    assert t1 > math.radians(9)  # the one-sided test takes the spike for a kink
+    t2, _ = kink_strength(bar, y, b1=-30.0, b2=30.0, half_length=60.0, half_width=hw, side=side)
+    assert t2 < math.radians(3)
+    # a bar bent by 30 degrees at y = 0: both sides turn there
+    ang = math.radians(30)
+    c, s_ = math.cos(ang), math.sin(ang)
+    bent = _polyline([(-60, -hw), (0, -hw), (60 * c, -hw + 60 * s_), (60 * c - 2 * hw * s_, hw + 60 * s_ - 0.0),
+                      (0 - hw * math.tan(ang / 2), hw), (-60, hw)])
+    yb = bent[:, 0]
+    sb = bent[:, 1] > bent[:, 0].clamp_min(0) * math.tan(ang)
+    t3, y3 = kink_strength(bent, yb, b1=-30.0, b2=30.0, half_length=60.0, half_width=hw, side=sb)
+    assert t3 > math.radians(20) and abs(y3) < 2 * hw

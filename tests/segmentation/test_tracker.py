@@ -182,3 +182,26 @@ def test_near_gap_marks_the_points_next_to_a_gap():
     cut = torch.cat([ring[:80], ring[120:]])  # 40 points hidden
     near = ArticulatedTracker._near_gap(cut)(3.0)
     assert bool(near[79]) and bool(near[80]) and not bool(near[40]) and not bool(near[0])
+
+
+def test_a_coasting_part_stays_joined_to_its_seen_neighbour():
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def params(x, y):
+        return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.zeros(1, dtype=d)),
+                          Shape(one * 10.0, one, one * 4.0, None, one),
+                          GlobalDeformation(0 * one, 0 * one, -one, one), None)
+
+    tr = ArticulatedTracker()
+    tr.parts = [Part(1, None, 0, params(0.0, 0.0)), Part(2, None, 0, params(3.0, 75.0))]  # part 2 drifted
+    tr.joints = [Joint(1, 1, 2, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))]
+    tr.parts[1].coasting = True
+    before = tr.parts[1].params.pose.rotation.clone()
+    tr._pin_coasting()
+    j = tr.joints[0]
+    torch.testing.assert_close(tr._joint_point(j, 1), tr._joint_point(j, 2))
+    torch.testing.assert_close(tr.parts[1].params.pose.rotation, before)  # rotation kept
+    torch.testing.assert_close(tr.parts[0].params.pose.translation, torch.zeros(1, 2, dtype=d))  # seen part untouched

@@ -106,7 +106,7 @@ def contour_turning(points: Tensor, window: float) -> Tensor:
 
 def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_length: float,
                   half_width: float, thresholds: SplitThresholds = SplitThresholds(),
-                  weights: Tensor | None = None) -> tuple[float, float]:
+                  weights: Tensor | None = None, side: Tensor | None = None) -> tuple[float, float]:
     """Largest |turning| of the data inside a part's bending zone and where it is.
 
     Args:
@@ -114,6 +114,11 @@ def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half
         model_y: ``(N,)`` undeformed model-frame y of each datum's nearest model point.
         b1, b2: the bending zone; half_length, half_width: the part's ``a0 a2`` and ``a0 a1``.
         weights: ``(N,)`` the part's force weights; data with weight < 0.5 are ignored.
+        side: optional ``(N,)`` bool, which side of the part's axis each datum is on. Given,
+            a kink must show on both sides at about the same place (within a half-width
+            along the axis): a joint turns the contour on its inner and its outer side, a
+            ragged stretch of one edge (a noisy, shaded side) does not. The strength is
+            then the smaller of the two sides' turnings.
 
     Returns:
         ``(turning, y)``: the largest absolute turning (radians) and the model y there
@@ -129,6 +134,18 @@ def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half
     if not bool(inside.any()):
         return 0.0, float("nan")
     t = turn.masked_fill(~inside, -1.0)
+    if side is not None:
+        # for each datum, the strongest turning on the other side within a half-width of it
+        # along the axis; the kink's strength is the smaller of the two
+        a, b = inside & side, inside & ~side
+        if not (bool(a.any()) and bool(b.any())):
+            return 0.0, float("nan")
+        near = (model_y[:, None] - model_y[None, :]).abs() <= half_width
+        other = torch.where(side[:, None], b[None, :], a[None, :]) & near
+        best = torch.where(other, t[None, :], torch.full_like(t[None, :], -1.0)).amax(-1)
+        t = torch.minimum(t, best).masked_fill(~inside, -1.0)
+        i = int(t.argmax())
+        return float(t[i]), float(model_y[i])
     i = int(t.argmax())
     return float(turn[i]), float(model_y[i])
 

@@ -42,6 +42,7 @@ from ..fitting.fuzzy import fuzzy_weights
 from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
 from ..geometry.rotations import matrix_to_angle, wrap_angle
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
+                           part_primitive,
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
@@ -80,12 +81,14 @@ class TrackerOptions:
     pose_noise / motion_noise: the pose filter's measurement noise and process noise
     (acceleration), in half-widths (translations) and in half-widths per half-length
     (angles). coast_fraction: a part keeping less than this fraction of its usual data
-    coasts on its prediction.
+    coasts on its prediction; pin_coasting: such a part stays joined to its neighbours
+    that see their data (default True).
     """
 
     thresholds: SplitThresholds = SplitThresholds()
     min_age: int = 3
     kink_frames: int = 2
+    kink_both_sides: bool = True
     measure_free_ends: bool = False
     baseline_frames: int = 3
     max_parts: int = 6
@@ -102,6 +105,7 @@ class TrackerOptions:
     joint_axis_prior: float | None = 0.15
     restart_joint_history: bool = True
     joint_resplit_noise: float = 0.5
+    pin_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
     bending_stiffness: float = 0.002
@@ -334,6 +338,29 @@ class ArticulatedTracker:
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
         return model, weights, rms
 
+    def _pin_coasting(self) -> None:
+        """A coasting part keeps its predicted rotation but stays joined: it is moved so that
+        its copies of its joints (established, or still the split's kink: the best guess
+        there is) meet those of the neighbours that see their data (the mean gap, for a
+        part between two). Without this, a part hidden for long drifts on its prediction."""
+        if not self.options.pin_coasting:
+            return
+        for part in self.parts:
+            if not part.coasting:
+                continue
+            gaps = []
+            for j in self.joints:
+                if part.id not in (j.a, j.b):
+                    continue
+                other = j.b if part.id == j.a else j.a
+                if self.part(other).coasting:
+                    continue
+                gaps.append(self._joint_point(j, other) - self._joint_point(j, part.id))
+            if gaps:
+                shift = torch.stack(gaps).mean(0)
+                p = part.params
+                part.params = p._replace(pose=p.pose._replace(translation=p.pose.translation + shift))
+
     def _coasting(self, ids: list[int], weights: Tensor) -> Tensor:
         """``(K,)`` bool: parts whose data support fell below ``coast_fraction`` of their
         usual support (contour hidden by an occluder): they keep their prediction."""
@@ -422,6 +449,7 @@ class ArticulatedTracker:
         accept = self._gate(points, init, cov)
         model, weights, rms = self._fit(points, init, ids, accept=accept)
         self._store(model, rms)
+        self._pin_coasting()
         self._filter(init)
         if occluded is None:
             occluded = not allow_split
@@ -547,6 +575,11 @@ class ArticulatedTracker:
             i0 = torch.floor(t_i).long().clamp_max(o.n_samples - 1)
             f = t_i - i0.to(t_i.dtype)
             my = torch.lerp(sm.model_y[i][i0], sm.model_y[i][torch.remainder(i0 + 1, o.n_samples)], f)
+            side = None
+            if o.kink_both_sides:
+                # which side of the axis each datum's nearest model point is on
+                mx = part_primitive(p, sm.u[i:i + 1])[0, :, 0]
+                side = torch.lerp(mx[i0], mx[torch.remainder(i0 + 1, o.n_samples)], f) > 0
             # the corner at a known joint is not a new kink: ignore the data around it
             wi = weights[i].clone()
             if gap is not None:
@@ -560,7 +593,8 @@ class ArticulatedTracker:
                         xj = self._joint_point(j, pid)
                         wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
             turning, ky = kink_strength(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
-                                        half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi)
+                                        half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi,
+                                        side=side)
             # criterion 1 looks at the error of fit where the kink is as well: on a long
             # part a kink raises the residuals of a few data, hardly the whole part's rms
             rms = part.rms_history[-1]
