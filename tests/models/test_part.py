@@ -449,6 +449,11 @@ def test_project_restores_valid_ranges(dim):
     d = p.deformation
     assert bool((d.b1 <= d.b2).all())
     assert bool((d.b1 >= -L).all()) and bool((d.b2 <= L).all())
+    # the zone keeps a length (a zero-length zone cannot bend): at least a half-width, or
+    # the whole interior when that is shorter
+    inner = L - torch.minimum(2.0 * p.shape.a0 * p.shape.a1, 0.5 * L)
+    need = torch.minimum(p.shape.a0 * p.shape.a1, inner)
+    assert bool((d.b2 - d.b1 >= need - 1e-12).all())
     for a in (p.shape.a0, p.shape.a1, p.shape.a2) + ((p.shape.a3,) if dim == 3 else ()):
         assert bool((a > 0).all())
     assert bool((p.shape.eps > 0).all()) and bool((d.taper.abs() < 1).all())

@@ -529,7 +529,8 @@ class PartModel(nn.Module):
         and the bending zone ``b1 <= b2`` stays in the part's interior: at least
         ``min(2 w, L/2)`` from either end (``L = a0 a2`` the half-length, ``w =
         a0 a1`` the half-width), so that a bend is never absorbed by the rounded
-        ends. Called by the fitter after each step.
+        ends, and at least ``w`` long (a zone of zero length could not bend). Called
+        by the fitter after each step.
         """
         for a in (self.a0, self.a1, self.a2, self.a3):
             if a is not None:
@@ -540,5 +541,13 @@ class PartModel(nn.Module):
         inner = L - torch.minimum(2.0 * self.a0 * self.a1, 0.5 * L)
         self.b1.copy_(torch.maximum(torch.minimum(self.b1, inner), -inner))
         self.b2.copy_(torch.maximum(torch.minimum(self.b2, inner), self.b1))
+        # a zone of zero length cannot bend (the angle b0 (b2 - b1) and its gradient in b0
+        # vanish): keep it at least a half-width long (or the whole interior, if shorter)
+        m = torch.minimum(self.a0 * self.a1, inner)
+        mid = 0.5 * (self.b1 + self.b2)
+        mid = torch.maximum(torch.minimum(mid, inner - 0.5 * m), -inner + 0.5 * m)
+        short = (self.b2 - self.b1) < m
+        self.b1.copy_(torch.where(short, mid - 0.5 * m, self.b1))
+        self.b2.copy_(torch.where(short, mid + 0.5 * m, self.b2))
         if self.dim == 3:
             self.rotation.copy_(normalize_quaternion(self.rotation))
