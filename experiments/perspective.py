@@ -23,8 +23,12 @@ The projected-3D path knows the camera (K and extrinsics) and the motion plane
 (d) ``d_camera``: the library's perspective path (:func:`torch_artseg.pipeline_camera.run_sequence_camera`:
     only K is given, the motion plane is estimated, no ground-truth labels) next to the 2D
     pipeline on the same 40 frames and the same silhouettes (the rendered masks): parts found,
-    joint median / max pixel errors, the estimated plane tilt. ``--only-camera`` runs (d) alone
-    (written to ``perspective_camera.csv`` unless ``--out`` is given).
+    joints found (``joints_added_3d``: those the camera path added where the 2D decomposition
+    missed a joint between touching parts), joint median / max pixel errors, the plane tilt
+    used and whether it was estimated (``plane_estimated`` 1) or the fronto-parallel plane
+    kept (0: the tilt did not explain the links' length changes clearly enough).
+    ``--only-camera`` runs (d) alone (written to ``perspective_camera.csv`` unless ``--out``
+    is given).
 
 Writes ``experiments/out/perspective.csv`` (long format:
 ``section,sequence,tilt_deg,method,metric,value``) and prints the rows.
@@ -386,6 +390,7 @@ def run_camera_pipeline(seq: Sequence3D, rows: list[dict], *, verbose: bool = Tr
             t0 = time.time()
             if method == "2d_pipeline":
                 res = run_sequence_2d(frames, d, masks=masks)
+                res2d_joints = list(res.summary["joints"])
             else:
                 res = run_sequence_camera(frames, d, camera=PerspectiveCamera(seq.camera.K.clone()), masks=masks)
             secs = time.time() - t0
@@ -399,6 +404,8 @@ def run_camera_pipeline(seq: Sequence3D, rows: list[dict], *, verbose: bool = Tr
             add(method, f"joint{k + 1}_err_px_max", e.max())
         if method == "camera_pipeline":
             add(method, "plane_tilt_deg", math.degrees(res.plane.tilt))
+            add(method, "plane_estimated", float(res.plane.source == "estimated"))
+            add(method, "joints_added_3d", len(res.summary["joints"]) - len(res2d_joints))
         add(method, "seconds", secs)
     if verbose:
         _print(rows[first:])

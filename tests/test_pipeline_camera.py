@@ -155,3 +155,83 @@ def test_cli_orthographic_path_unchanged(tmp_path, few_frames):
     with open(out / "joints.csv", newline="") as fh:
         assert next(csv.reader(fh)) == ["frame", "joint", "part_a", "part_b", "x", "y"]
     assert "camera" not in json.loads((out / "summary.json").read_text())
+
+
+# ----------------------------------------------------------------------------- 3D stage helpers
+
+
+def test_options_validate_new_fields():
+    with pytest.raises(ValueError, match="tilt_evidence"):
+        CameraOptions(tilt_evidence=0.0)
+    with pytest.raises(ValueError, match="max_joint_discrepancy"):
+        CameraOptions(max_joint_discrepancy=-1.0)
+
+
+def _frame(t, labels, ids, joints, hw=3.0):
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.pipeline_camera import _Frame
+
+    B = len(ids)
+    one = torch.ones(B, dtype=torch.float64)
+    params = PartParams(Pose(torch.zeros(B, 2, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)),
+                        Shape(one, hw * one, 4 * hw * one, None, torch.ones(B, 2, dtype=torch.float64)),
+                        GlobalDeformation(0 * one, 0 * one, -one, one), None)
+    return _Frame(t, ids, params, np.zeros((0, 2)), np.zeros((B, 0)), labels, joints)
+
+
+def test_adjacent_pairs_proposes_missed_joints_only():
+    """Two touching parts without a joint are a candidate; joined or distant parts are not."""
+    from torch_artseg.pipeline_camera import _adjacent_pairs
+
+    lab = np.zeros((20, 40), dtype=np.uint8)
+    lab[5:15, 2:12] = 2
+    lab[5:15, 12:22] = 4  # touches 2 along 10 rows
+    lab[5:15, 30:38] = 5  # apart from both
+    frames = [_frame(t, lab, [2, 4, 5], []) for t in range(8)]
+    assert _adjacent_pairs(frames) == [(0, 2, 4)]
+    joined = [_frame(t, lab, [2, 4, 5], [(1, 2, 4)]) for t in range(8)]
+    assert _adjacent_pairs(joined) == []
+    # too few frames of contact
+    assert _adjacent_pairs(frames[:3]) == []
+
+
+def _planar_links(tilt_deg: float):
+    """Image data of two rigid links rotating on a plane tilted about the camera x axis:
+    segment end rays, link ids and (centre ray, half-width) samples."""
+    from torch_artseg.pipeline_camera import _rays_cam
+
+    K = torch.tensor([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]], dtype=torch.float64)
+    a = math.radians(tilt_deg)
+    e1 = torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    e2 = torch.tensor([0, math.cos(a), math.sin(a)], dtype=torch.float64)  # in-plane axes
+    o = torch.tensor([0, 0, 250.0], dtype=torch.float64)
+    P, Q, L, C, W, WL = [], [], [], [], [], []
+    for t in range(20):
+        for k, (length, radius, phi) in enumerate(((40.0, 9.0, 0.3 + 0.02 * t), (30.0, 7.0, 0.3 + 0.12 * t))):
+            start = o + (k * 40.0) * (math.cos(0.3) * e1 + math.sin(0.3) * e2)
+            end = start + length * (math.cos(phi) * e1 + math.sin(phi) * e2)
+            mid = 0.5 * (start + end)
+            P.append(start)
+            Q.append(end)
+            L.append(k)
+            C.append(mid)
+            W.append(400.0 * radius / mid[2])
+            WL.append(k)
+    proj = lambda X: (torch.stack(X) @ K.T)[:, :2] / torch.stack(X)[:, 2:]  # noqa: E731
+    return (_rays_cam(K, proj(P)), _rays_cam(K, proj(Q)), torch.tensor(L),
+            (_rays_cam(K, proj(C)), torch.stack(W), torch.tensor(WL)), e1.cross(e2, dim=0))
+
+
+@pytest.mark.parametrize("tilt", [0.0, 30.0])
+def test_plane_search_recovers_tilt_and_its_sign(tilt):
+    """The length constancy finds the tilt; the widths (depth gradient) pick the right one
+    of the tilt and its mirror; the fronto-parallel plane costs more when tilted."""
+    from torch_artseg.pipeline_camera import _normal, _plane_cost, _search_plane
+
+    dp, dq, link, widths, n_true = _planar_links(tilt)
+    best, cost = _search_plane(dp, dq, link, 0.02, math.radians(75.0), widths)
+    n = _normal(best[0:1], best[1:2])[0]
+    assert math.degrees(math.acos(min(1.0, abs(float(n @ n_true))))) < 2.0
+    fronto = _plane_cost(torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64), dp, dq, link, 0.02, widths)
+    if tilt > 0:
+        assert cost < 0.3 * float(fronto[0])

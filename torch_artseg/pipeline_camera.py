@@ -17,8 +17,15 @@ direction, foreshortening) and the 2D joints are off by several pixels. This run
    (3-dof pose on the plane; warm-started from the part's previous frame; the shape is
    free during the part's first frames, then held at their median: the links are rigid);
 4. **solves each joint in 3D** over all frames where both its parts were fitted, with
-   :func:`~torch_artseg.segmentation.joints.solve_joint` (d = 3) reweighted robustly as
-   the 2D tracker does, and projects it to the image;
+   :func:`~torch_artseg.segmentation.joints.solve_joint_robust` (d = 3) and the 2D
+   tracker's noise model: a middle link (both its ends are joints) is located along its
+   axis only by its joints, so its axial noise is large, and a prior holds the joint near
+   both links' centrelines and on the plane (a capsule chain's hinges lie on the links'
+   axes); the joint is projected to the image. Under a tilted view the 2D decomposition
+   may miss a joint (its test of rigid image motion fails under foreshortening): two
+   never-split parts whose labels touch in most frames get a candidate joint, kept when
+   the joint carried by each part agrees in 3D (``CameraOptions.max_joint_discrepancy``
+   half-widths) and reported from the first frame of contact;
 5. writes the results contract of DESIGN.md §6 (see :func:`run_sequence_camera`).
 
 What the image determines (monocular, known K)
@@ -27,15 +34,21 @@ What the image determines (monocular, known K)
   the plane. The hinge centres lie on the links' axes, so the image of a hinge is the
   intersection of its two links' image axes (a projective invariant), and the centre of
   a free end's cap lies on its link's axis one half-width in from the tip; a rigid link
-  keeps its length between these points *in the plane*. The estimate is the plane
-  normal whose back-projection keeps each link's length most nearly constant (a robust,
-  Cauchy, sum over frames of the log-length deviations from each link's median, minimised
-  by a grid then pattern search over tilt and tilt direction). Under near-orthographic
-  viewing a tilt ``+alpha`` and its mirror ``-alpha`` look nearly alike (exactly alike under
-  orthographic projection); perspective separates them weakly and the lower cost wins.
-  Without links that rotate in the plane (no joint, or too little motion) the
-  orientation is not observable and the fronto-parallel plane is used
-  (``plane_source = "fronto_parallel"``, the 2D path's assumption).
+  keeps its length between these points *in the plane*. The links are those never split,
+  measured in every frame from a few frames after they appear (not only from the frame a
+  joint was established). The estimate is the plane normal whose back-projection keeps each
+  link's length most nearly constant (a robust, Geman-McClure, sum over frames of the
+  log-length deviations from each link's median, minimised by a grid then pattern search
+  over tilt and tilt direction). Under near-orthographic viewing a tilt ``+alpha`` and its
+  mirror ``-alpha`` give nearly the same lengths (exactly the same under orthographic
+  projection); the links' image widths separate them: a link of radius ``r`` at depth ``Z``
+  is ``f r / Z`` wide, so the same robust sum over each link's ``log(half-width x depth)``
+  deviations (its radius, constant) is added to the cost, which sees the plane's depth
+  gradient across the image (the mirror plane would give nearly the same image joints). **Model selection**: the tilted plane is used only when its cost
+  is below ``CameraOptions.tilt_evidence`` (0.3) times the fronto-parallel plane's; else
+  the fronto-parallel plane is kept (``plane_source = "fronto_parallel"``, the 2D path's
+  assumption), as it is without links that rotate in the plane (no joint, or too little
+  motion). A wrong large tilt costs the lift more than the fronto-parallel plane does.
 * **Plane offset / scale**: not observable: scaling the scene about the camera centre
   leaves the images unchanged. Convention: the plane passes through the point at
   camera depth ``reference_depth`` on the viewing ray through the centroid of the first
@@ -72,7 +85,7 @@ from .io import InputError, ResultsWriter, Segmenter, draw_overlay
 from .models.part import PartParams, Shape, cat_params, contour_u_even, part_points
 from .pipeline import _as_source, run_sequence
 from .pipeline3d import PART_COLUMNS_3D, _joint_rows, _part_rows
-from .segmentation.joints import solve_joint_robust
+from .segmentation.joints import link_point_noise, solve_joint_robust
 from .segmentation.tracker import FrameState, TrackerOptions
 from .segmentation.tracker3d import FrameState3D
 
@@ -107,6 +120,13 @@ class CameraOptions:
             intersection to be used for the plane (radians, default 15 degrees).
         max_tilt: largest tilt of the plane normal from the optical axis searched
             (radians, default 75 degrees).
+        tilt_evidence: the estimated tilted plane is used only when its robust cost is
+            below this fraction of the fronto-parallel plane's, in (0, 1] (default 0.3);
+            otherwise the fronto-parallel plane (see :func:`estimate_motion_plane`).
+        max_joint_discrepancy: a joint that the 2D decomposition did not establish between
+            two parts whose labels touch is added when, in 3D, the joint carried by each part
+            stays within this many half-widths (of the thinner part) of the other's over
+            the frames (median; default 0.3).
         shape_frames: frames a part's 3D shape is fitted after it appears; then it is held
             at the median of those fits (rigid links). Default 4.
         fit_iterations: Euler steps of each per-frame 3D fit (warm-started; default 40).
@@ -120,6 +140,8 @@ class CameraOptions:
     reference_depth: float | None = None
     min_joint_angle: float = math.radians(15.0)
     max_tilt: float = math.radians(75.0)
+    tilt_evidence: float = 0.3
+    max_joint_discrepancy: float = 0.3
     shape_frames: int = 4
     fit_iterations: int = 40
     grid: tuple[int, int] = (12, 64)
@@ -138,6 +160,11 @@ class CameraOptions:
             raise ValueError(f"min_joint_angle: expected a value in (0, pi/2), got {self.min_joint_angle!r}")
         if not (0.0 < self.max_tilt < math.pi / 2):
             raise ValueError(f"max_tilt: expected a value in (0, pi/2), got {self.max_tilt!r}")
+        if not (self.max_joint_discrepancy > 0 and math.isfinite(self.max_joint_discrepancy)):
+            raise ValueError("max_joint_discrepancy: expected a finite value > 0, "
+                             f"got {self.max_joint_discrepancy!r}")
+        if not (0.0 < self.tilt_evidence <= 1.0):
+            raise ValueError(f"tilt_evidence: expected a value in (0, 1], got {self.tilt_evidence!r}")
         for name in ("shape_frames", "fit_iterations", "min_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -154,8 +181,9 @@ class PlaneEstimate(NamedTuple):
         plane: the :class:`MotionPlane` (world frame of the camera; unit normal pointing
             towards the camera).
         tilt: angle between the plane normal and the optical axis, radians.
-        source: ``"estimated"``, ``"fronto_parallel"`` (not enough foreshortening data:
-            the plane parallel to the image) or ``"given"``.
+        source: ``"estimated"``, ``"fronto_parallel"`` (not enough foreshortening data,
+            or a tilt that does not explain it clearly: the plane parallel to the image) or
+            ``"given"``.
         cost: final robust cost (dimensionless; NaN when not estimated).
         samples: number of (link, frame) lengths used.
     """
@@ -285,20 +313,36 @@ def _straight_axes(frames: list[_Frame], min_points: int) -> dict[tuple[int, int
     return out
 
 
-def _link_segments(frames: list[_Frame], axes: dict, min_angle: float) -> tuple[Tensor, Tensor, Tensor]:
+def _link_segments(frames: list[_Frame], axes: dict, min_angle: float, *, settle: int = 3
+                   ) -> tuple[Tensor, Tensor, Tensor]:
     """Image end points of the links' rigid segments: ``(p (M, 2), q (M, 2), link index (M,))``.
 
-    A hinge's image is the intersection of its two links' image axes (kept where they
-    meet at ``min_angle`` or more); a link with one hinge runs from it to its free end's
-    cap centre (one half-width in from the fitted tip), a link with two hinges between them.
+    The hinges are the joints the 2D decomposition established (at any frame) between parts
+    that never split (those alive at the last frame: a part that split was several links);
+    each is used in every frame where both its parts were fitted, ``settle`` frames after the
+    younger one appeared (a new part settles), not only from the frame the joint was
+    established (the links are rigid all along). A hinge's image
+    is the intersection of its two links' image axes (a projective invariant; kept where
+    they meet at ``min_angle`` or more); a link with one hinge runs from it to its free
+    end's cap centre (one half-width in from the fitted tip), a link with two hinges between
+    them.
     """
+    final = set(frames[-1].ids) if frames else set()
+    pairs = sorted({j for fr in frames for j in fr.joints if j[1] in final and j[2] in final})
+    first: dict[int, int] = {}
+    for fr in frames:
+        for pid in fr.ids:
+            first.setdefault(pid, fr.t)
     ps, qs, ks = [], [], []
     index: dict[int, int] = {}
     for fr in frames:
+        live = [(a, b) for _, a, b in pairs if (fr.t, a) in axes and (fr.t, b) in axes
+                and fr.t - max(first[a], first[b]) >= settle]
         hinge: dict[int, list[Tensor]] = {}
-        for _, a, b in fr.joints:
-            if (fr.t, a) not in axes or (fr.t, b) not in axes:
-                continue
+        degree: dict[int, int] = {}
+        for a, b in live:
+            degree[a] = degree.get(a, 0) + 1
+            degree[b] = degree.get(b, 0) + 1
             ca, ua, _, _ = axes[(fr.t, a)]
             cb, ub, _, _ = axes[(fr.t, b)]
             cross = float(ua[0] * ub[1] - ua[1] * ub[0])
@@ -309,10 +353,6 @@ def _link_segments(frames: list[_Frame], axes: dict, min_angle: float) -> tuple[
             x = ca + s[0] * ua
             hinge.setdefault(a, []).append(x)
             hinge.setdefault(b, []).append(x)
-        degree: dict[int, int] = {}
-        for _, a, b in fr.joints:
-            degree[a] = degree.get(a, 0) + 1
-            degree[b] = degree.get(b, 0) + 1
         for pid, xs in hinge.items():
             if degree.get(pid) == 2 and len(xs) == 2:
                 p, q = xs
@@ -334,68 +374,91 @@ def _link_segments(frames: list[_Frame], axes: dict, min_angle: float) -> tuple[
     return torch.stack(ps), torch.stack(qs), torch.tensor(ks)
 
 
-def _plane_cost(normals: Tensor, dp: Tensor, dq: Tensor, link: Tensor, scale: float = 0.02) -> Tensor:
-    """Robust cost ``(C,)`` of candidate camera-frame normals ``(C, 3)``: Cauchy sum of each
-    link's log-length deviations from its median (lengths back-projected onto n.X = 1)."""
+def _link_widths(frames: list[_Frame], axes: dict, *, settle: int = 3) -> tuple[Tensor, Tensor, Tensor]:
+    """The links' image half-widths: ``(centre pixel (W, 2), half-width (W,) px, link index (W,))``
+    for every frame of every never-split part (alive at the last frame), ``settle`` frames
+    after it appeared. A link of radius ``r`` at camera depth ``Z`` is ``f r / Z`` wide: the
+    change of width with the position in the image tells the plane's depth gradient, and
+    so which of a tilt ``+alpha`` and its mirror ``-alpha`` is seen."""
+    final = sorted(set(frames[-1].ids)) if frames else []
+    first: dict[int, int] = {}
+    for fr in frames:
+        for pid in fr.ids:
+            first.setdefault(pid, fr.t)
+    cs, hs, ks = [], [], []
+    for fr in frames:
+        for pid in fr.ids:
+            if pid in final and (fr.t, pid) in axes and fr.t - first[pid] >= settle:
+                c, _, _, hw = axes[(fr.t, pid)]
+                cs.append(c)
+                hs.append(hw)
+                ks.append(final.index(pid))
+    if not cs:
+        return torch.zeros(0, 2, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), \
+            torch.zeros(0, dtype=torch.long)
+    return torch.stack(cs), torch.stack(hs).clamp_min(1e-6), torch.tensor(ks)
+
+
+def _per_link_dev(v: Tensor, link: Tensor) -> Tensor:
+    """``v (C, M)`` minus its median over each link's samples (``link (M,)``)."""
+    dev = torch.zeros_like(v)
+    for k in torch.unique(link):
+        sel = link == k
+        dev[:, sel] = v[:, sel] - v[:, sel].median(dim=1, keepdim=True).values
+    return dev
+
+
+def _log_length_dev(normals: Tensor, dp: Tensor, dq: Tensor, link: Tensor) -> Tensor:
+    """Deviations ``(C, M)`` of each segment's log-length from its link's median, the
+    segments back-projected onto the planes ``n.X = 1`` of the candidate camera-frame
+    normals ``(C, 3)`` (the plane's offset only scales all lengths)."""
     Xp = dp[None] / (dp[None] @ normals[..., None])  # (C, M, 3)
     Xq = dq[None] / (dq[None] @ normals[..., None])
     logl = torch.log((Xp - Xq).norm(dim=-1).clamp_min(1e-12))  # (C, M)
-    cost = torch.zeros(normals.shape[0], dtype=normals.dtype)
-    for k in torch.unique(link):
-        sel = link == k
-        v = logl[:, sel]
-        med = v.median(dim=1, keepdim=True).values
-        cost = cost + torch.log1p(((v - med) / scale).square()).sum(-1) / max(1, int(sel.sum())) ** 0.5
+    return _per_link_dev(logl, link)
+
+
+def _plane_cost(normals: Tensor, dp: Tensor, dp_q: Tensor, link: Tensor, scale: float,
+                widths: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+    """Robust cost ``(C,)`` of candidate normals ``(C, 3)``: the Geman-McClure sum
+    ``sum r^2 / (1 + r^2)``, ``r = dev / scale``, of the log-length deviations
+    (:func:`_log_length_dev`): about the chi-square ``sum r^2`` for the inliers, at most 1 for
+    an outlier (a hinge misplaced by a bad intersection or a part that is still settling).
+    ``widths``: ``(centre rays (W, 3), half-widths (W,), link (W,))``: adds the same sum over
+    the deviations of each link's ``log(half-width x depth)`` (its radius, constant)."""
+    r2 = (_log_length_dev(normals, dp, dp_q, link) / scale).square()
+    cost = (r2 / (1.0 + r2)).sum(-1)
+    if widths is not None and widths[0].shape[0] > 0:
+        dc, hw, wl = widths
+        depth = 1.0 / (dc[None] @ normals[..., None])[..., 0].abs().clamp_min(1e-12)  # (C, W), plane n.X = 1
+        r2 = (_per_link_dev(torch.log(hw[None] * depth), wl) / scale).square()
+        cost = cost + (r2 / (1.0 + r2)).sum(-1)
     return cost
 
 
-def estimate_motion_plane(camera: PerspectiveCamera, frames: list[_Frame], *, reference_pixel: Tensor,
-                          reference_depth: float, min_joint_angle: float = math.radians(15.0),
-                          max_tilt: float = math.radians(75.0), min_points: int = 12) -> PlaneEstimate:
-    """Estimate the plane of an articulated motion with parallel hinge axes from its frames.
-
-    See the module docstring for the principle (foreshortening of rigid links) and for what
-    is observable. Internal frames come from the 2D pass of :func:`run_sequence_camera`.
-
-    Args:
-        camera: the unbatched :class:`PerspectiveCamera` (float64 K).
-        frames: the 2D pass's per-frame records.
-        reference_pixel: ``(2,)`` pixel whose viewing ray fixes the plane's offset.
-        reference_depth: camera depth of the plane along that ray (world units, > 0).
-        min_joint_angle, max_tilt, min_points: see :class:`CameraOptions`.
-
-    Returns:
-        :class:`PlaneEstimate`.
-    """
-    K = camera.K.detach().to(torch.float64).cpu()
-    axes = _straight_axes(frames, min_points)
-    p, q, link = _link_segments(frames, axes, min_joint_angle)
-    d_ref = _rays_cam(K, reference_pixel.to(torch.float64).cpu())
-    p_cam = reference_depth * d_ref
-    n_links = int(torch.unique(link).numel()) if link.numel() else 0
-    frames_used = len(p) / max(1, n_links)
-    if len(p) == 0 or frames_used < MIN_PLANE_FRAMES:
-        n = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
-        plane = _to_world_plane(camera, n.to(camera.K), p_cam.to(camera.K))
-        return PlaneEstimate(plane, 0.0, "fronto_parallel", float("nan"), int(len(p)))
-    dp, dq = _rays_cam(K, p), _rays_cam(K, q)
-    # coarse grid over (tilt, azimuth), then a pattern search around the best candidates
-    tilts = torch.linspace(0.0, max_tilt, 16, dtype=torch.float64)
-    az = torch.linspace(-math.pi, math.pi, 25, dtype=torch.float64)[:-1]
+def _search_plane(dp: Tensor, dq: Tensor, link: Tensor, scale: float, max_tilt: float,
+                  widths: tuple[Tensor, Tensor, Tensor] | None = None) -> tuple[Tensor, float]:
+    """Grid over ``(tilt, azimuth)``, then a pattern search from the 4 best grid points and
+    their mirrors (azimuth + pi): ``((tilt, azimuth) (2,), cost)``."""
+    dt = dp.dtype
+    tilts = torch.linspace(0.0, max_tilt, 16, dtype=dt)
+    az = torch.linspace(-math.pi, math.pi, 25, dtype=dt)[:-1]
     tt, aa = torch.meshgrid(tilts, az, indexing="ij")
     cand = torch.stack([tt.reshape(-1), aa.reshape(-1)], -1)
-    cost = _plane_cost(_normal(cand[:, 0], cand[:, 1]), dp, dq, link)
+    cost = _plane_cost(_normal(cand[:, 0], cand[:, 1]), dp, dq, link, scale, widths)
     starts = cand[torch.argsort(cost)[:4]]
-    best, best_cost = None, float("inf")
+    # and their mirror tilts (the near-orthographic ambiguity: +alpha and -alpha about the
+    # same axis look alike, so the grid's best points may all lie in the wrong basin)
+    starts = torch.cat([starts, torch.stack([starts[:, 0], starts[:, 1] + math.pi], -1)])
+    offs0 = torch.tensor([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]], dtype=dt)
+    best, best_cost = starts[0], float("inf")
     for x in starts:
-        step = torch.tensor([max_tilt / 15, 2 * math.pi / 24], dtype=torch.float64)
-        c0 = float(_plane_cost(_normal(x[0:1], x[1:2]), dp, dq, link)[0])
+        step = torch.tensor([max_tilt / 15, 2 * math.pi / 24], dtype=dt)
+        c0 = float(_plane_cost(_normal(x[0:1], x[1:2]), dp, dq, link, scale, widths)[0])
         for _ in range(60):
-            offs = torch.tensor([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1], [-1, 1]],
-                                dtype=torch.float64) * step
-            trial = x + offs
+            trial = x + offs0 * step
             trial[:, 0] = trial[:, 0].clamp(0.0, max_tilt)
-            ct = _plane_cost(_normal(trial[:, 0], trial[:, 1]), dp, dq, link)
+            ct = _plane_cost(_normal(trial[:, 0], trial[:, 1]), dp, dq, link, scale, widths)
             i = int(ct.argmin())
             if float(ct[i]) < c0:
                 x, c0 = trial[i], float(ct[i])
@@ -405,6 +468,60 @@ def estimate_motion_plane(camera: PerspectiveCamera, frames: list[_Frame], *, re
                     break
         if c0 < best_cost:
             best, best_cost = x, c0
+    return best, best_cost
+
+
+def estimate_motion_plane(camera: PerspectiveCamera, frames: list[_Frame], *, reference_pixel: Tensor,
+                          reference_depth: float, min_joint_angle: float = math.radians(15.0),
+                          max_tilt: float = math.radians(75.0), min_points: int = 12,
+                          tilt_evidence: float = 0.3, scale: float = 0.02) -> PlaneEstimate:
+    """Estimate the plane of an articulated motion with parallel hinge axes from its frames.
+
+    See the module docstring for the principle (foreshortening of rigid links) and for what
+    is observable. Internal frames come from the 2D pass of :func:`run_sequence_camera`.
+
+    Model selection (a relative criterion): the best tilted plane replaces the
+    fronto-parallel one (the 2D path's assumption, ``source = "fronto_parallel"``) only when
+    its robust cost is below ``tilt_evidence`` times the fronto-parallel plane's: a tilt
+    that explains only part of the length changes is more often fitted to the measurement
+    errors (hinges misplaced by the links' image axes, links still settling after a split,
+    correlated from frame to frame) than seen, and a wrong large tilt costs the 3D lift
+    more than the fronto-parallel plane does.
+
+    Args:
+        camera: the unbatched :class:`PerspectiveCamera` (float64 K).
+        frames: the 2D pass's per-frame records.
+        reference_pixel: ``(2,)`` pixel whose viewing ray fixes the plane's offset.
+        reference_depth: camera depth of the plane along that ray (world units, > 0).
+        min_joint_angle, max_tilt, min_points, tilt_evidence: see :class:`CameraOptions`.
+        scale: scale of the log-length deviations in the robust cost (default 0.02: 2 %).
+
+    Returns:
+        :class:`PlaneEstimate` (``cost``: the robust cost of the chosen plane).
+    """
+    if not (0.0 < tilt_evidence <= 1.0):
+        raise ValueError(f"tilt_evidence: expected a value in (0, 1], got {tilt_evidence!r}")
+    if not (scale > 0.0 and math.isfinite(scale)):
+        raise ValueError(f"scale: expected a finite value > 0, got {scale!r}")
+    K = camera.K.detach().to(torch.float64).cpu()
+    axes = _straight_axes(frames, min_points)
+    p, q, link = _link_segments(frames, axes, min_joint_angle)
+    d_ref = _rays_cam(K, reference_pixel.to(torch.float64).cpu())
+    p_cam = reference_depth * d_ref
+    n_links = int(torch.unique(link).numel()) if link.numel() else 0
+    frames_used = len(p) / max(1, n_links)
+    fronto = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    if len(p) == 0 or frames_used < MIN_PLANE_FRAMES:
+        plane = _to_world_plane(camera, fronto.to(camera.K), p_cam.to(camera.K))
+        return PlaneEstimate(plane, 0.0, "fronto_parallel", float("nan"), int(len(p)))
+    dp, dq = _rays_cam(K, p), _rays_cam(K, q)
+    wc, wh, wl = _link_widths(frames, axes)
+    widths = (_rays_cam(K, wc), wh, wl)
+    best, best_cost = _search_plane(dp, dq, link, scale, max_tilt, widths)
+    cost0 = float(_plane_cost(fronto[None], dp, dq, link, scale, widths)[0])
+    if best_cost >= tilt_evidence * cost0:
+        plane = _to_world_plane(camera, fronto.to(camera.K), p_cam.to(camera.K))
+        return PlaneEstimate(plane, 0.0, "fronto_parallel", cost0, int(len(p)))
     n = _normal(best[0:1], best[1:2])[0]
     plane = _to_world_plane(camera, n.to(camera.K), p_cam.to(camera.K))
     return PlaneEstimate(plane, float(best[0]), "estimated", best_cost, int(len(p)))
@@ -537,10 +654,20 @@ def _lift(frames: list[_Frame], camera: PerspectiveCamera, plane: MotionPlane, o
     return _Lift(out_p, out_r)
 
 
-def _solve_joints(frames: list[_Frame], lift: _Lift) -> dict[tuple[int, int, int], tuple[Tensor, Tensor]]:
-    """Per (joint id, part a, part b): the joint ``(p_a, p_b)`` in the parts' model frames,
-    solved over every frame where both parts were fitted (the 2D tracker's robust MAP
-    estimate, :func:`~torch_artseg.segmentation.joints.solve_joint_robust`, here with d = 3)."""
+def _solve_joints(frames: list[_Frame], lift: _Lift, middle: set[int], *, joint_noise: float = 0.1,
+                  axial_noise: float = 1.0, axis_prior: float = 0.15
+                  ) -> dict[tuple[int, int, int], tuple[Tensor, Tensor]]:
+    """Per (joint id, part a, part b): the joint ``(p_a (3,), p_b (3,))`` in the parts' model
+    frames, solved over every frame where both parts were fitted (the 2D tracker's robust
+    MAP estimate, :func:`~torch_artseg.segmentation.joints.solve_joint_robust`, here with d = 3).
+
+    Noise model (as the 2D tracker's ``_joint_noise``, in half-widths ``hw`` of the thinner
+    part): each part's position is uncertain by ``joint_noise`` across its axis; a part in
+    ``middle`` (both its ends are joints, its position along its axis comes from them only)
+    by ``axial_noise`` along it. The prior holds the joint within ``axis_prior`` half-widths of
+    each part's centreline (model ``x``) and on the motion plane (model ``z`` = 0: the hinge
+    motion leaves the direction along the hinge axis free); along each axis it is weak.
+    """
     pairs = {(jid, a, b) for fr in frames for jid, a, b in fr.joints}
     out = {}
     for jid, a, b in sorted(pairs):
@@ -549,16 +676,158 @@ def _solve_joints(frames: list[_Frame], lift: _Lift) -> dict[tuple[int, int, int
             continue
         pa = cat_params([lift.params[(t, a)] for t in ts])
         pb = cat_params([lift.params[(t, b)] for t in ts])
-        hw = torch.minimum((pa.shape.a0 * pa.shape.a1).median(), (pb.shape.a0 * pb.shape.a1).median())
-        eye = torch.eye(3, dtype=hw.dtype, device=hw.device)
-        # isotropic frame noise of a tenth of a half-width; a weak prior (towards the part
-        # centres) only pins the direction the hinge motion leaves free (along its axis)
-        noise = (0.1 * hw) ** 2 * eye
-        prior = 1e-6 * len(ts) / (0.1 * hw) ** 2 * torch.eye(6, dtype=hw.dtype, device=hw.device)
-        sol = solve_joint_robust(pa.rotation_matrix(), pa.pose.translation, pb.rotation_matrix(),
-                                 pb.pose.translation, noise=noise, prior_precision=prior).estimate
+        hwa, hwb = (pa.shape.a0 * pa.shape.a1).median(), (pb.shape.a0 * pb.shape.a1).median()
+        hw = torch.minimum(hwa, hwb)
+        Ra, Rb = pa.rotation_matrix(), pb.rotation_matrix()
+        noise = (link_point_noise(Ra, joint_noise * hw, (axial_noise if a in middle else joint_noise) * hw)
+                 + link_point_noise(Rb, joint_noise * hw, (axial_noise if b in middle else joint_noise) * hw))
+        diag = torch.full((6,), 1e-6 * len(ts), dtype=hw.dtype, device=hw.device) / (joint_noise * hw) ** 2
+        for i, h in ((0, hwa), (3, hwb)):
+            diag[i] = 1.0 / (axis_prior * h) ** 2  # near the centreline
+            diag[i + 2] = 1.0 / (axis_prior * h) ** 2  # on the motion plane
+        sol = solve_joint_robust(Ra, pa.pose.translation, Rb, pb.pose.translation, noise=noise,
+                                 prior_precision=torch.diag(diag)).estimate
         out[(jid, a, b)] = (sol.p0, sol.p1)
     return out
+
+
+def _adjacent_pairs(frames: list[_Frame], *, min_contact: float = 1.0, min_fraction: float = 0.5,
+                    min_frames: int = 6) -> list[tuple[int, int, int]]:
+    """Candidate joints the 2D decomposition did not establish: ``(first frame, part a, part b)``.
+
+    Under a tilted view a rigid link's image motion is not rigid (foreshortening), so the 2D
+    tracker's test of a joint between two parts can fail where the 3D motion is a hinge.
+    Candidates are pairs of parts that never split (alive at the last frame), not yet
+    connected through established joints (the chain stays a tree), whose label regions
+    touch (4-neighbour pixel contacts, at least ``min_contact`` times the smaller part's
+    image half-width) in at least ``min_fraction`` of the frames where both exist and in
+    at least ``min_frames`` frames. The caller keeps those whose 3D motion fits a joint.
+    """
+    if not frames:
+        return []
+    final = set(frames[-1].ids)
+    parent = {pid: pid for pid in final}
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for fr in frames:
+        for _, a, b in fr.joints:
+            if a in final and b in final:
+                parent[root(a)] = root(b)
+    contact: dict[tuple[int, int], list[tuple[int, bool]]] = {}  # pair -> (frame, touching)
+    for fr in frames:
+        live = [pid for pid in fr.ids if pid in final]
+        if len(live) < 2:
+            continue
+        lab = fr.labels
+        hw = {}
+        for i, pid in enumerate(fr.ids):
+            if pid in final:
+                hw[pid] = float((fr.params.shape.a0 * fr.params.shape.a1)[i])
+        pairs_px: dict[tuple[int, int], int] = {}
+        for u, v in ((lab[:, :-1], lab[:, 1:]), (lab[:-1, :], lab[1:, :])):
+            sel = (u != v) & (u > 0) & (v > 0)
+            if not sel.any():
+                continue
+            lo, hi = np.minimum(u[sel], v[sel]).astype(np.int64), np.maximum(u[sel], v[sel]).astype(np.int64)
+            keys, counts = np.unique(lo * 65536 + hi, return_counts=True)
+            for k, c in zip(keys.tolist(), counts.tolist()):
+                pairs_px[(k // 65536, k % 65536)] = pairs_px.get((k // 65536, k % 65536), 0) + int(c)
+        for ia, a in enumerate(live):
+            for b in live[ia + 1:]:
+                key = (min(a, b), max(a, b))
+                n = pairs_px.get(key, 0)
+                contact.setdefault(key, []).append((fr.t, n >= min_contact * min(hw[a], hw[b])))
+    out = []
+    for (a, b), ts in sorted(contact.items()):
+        hits = [t for t, touching in ts if touching]
+        if root(a) == root(b) or len(hits) < min_frames or len(hits) < min_fraction * len(ts):
+            continue
+        parent[root(a)] = root(b)
+        out.append((hits[0], a, b))
+    return out
+
+
+def _joint_discrepancy(frames: list[_Frame], lift: _Lift, key: tuple[int, int, int],
+                       sol: tuple[Tensor, Tensor]) -> float:
+    """Median over frames of the distance between the joint carried by each of its two
+    parts, in units of the thinner part's half-width (about ``joint_noise`` for a joint)."""
+    _, a, b = key
+    d, hw = [], []
+    for fr in frames:
+        if (fr.t, a) in lift.params and (fr.t, b) in lift.params:
+            pa, pb = lift.params[(fr.t, a)], lift.params[(fr.t, b)]
+            xa = pa.pose.translation[0] + pa.rotation_matrix()[0] @ sol[0]
+            xb = pb.pose.translation[0] + pb.rotation_matrix()[0] @ sol[1]
+            d.append(float((xa - xb).norm()))
+            hw.append(min(float(pa.shape.a0[0] * pa.shape.a1[0]), float(pb.shape.a0[0] * pb.shape.a1[0])))
+    if not d:
+        return float("inf")
+    return float(np.median(d) / np.median(hw))
+
+
+class _Stage(NamedTuple):
+    """What the 3D stage of :func:`run_sequence_camera` gives."""
+
+    records: list  # the 2D records, with the joints added in 3D
+    plane: PlaneEstimate
+    lift: _Lift
+    joints3d: dict  # (joint id, part a, part b) -> (p_a (3,), p_b (3,))
+    added: list  # summary entries of the joints added in 3D
+
+
+def _camera_stage(records: list[_Frame], joints_2d: list[dict], camera: PerspectiveCamera, o: CameraOptions,
+                  dtype: torch.dtype, device) -> _Stage:
+    """The plane, the 3D lift and the 3D joints from the 2D pass's records (``joints_2d``:
+    the 2D summary's joint entries)."""
+    # joints the 2D decomposition missed (foreshortening): candidates from the labels'
+    # contacts, kept below if their 3D motion fits a joint
+    next_id = 1 + max([int(j["id"]) for j in joints_2d] + [0])
+    extra: dict[tuple[int, int, int], int] = {}
+    for t0, a, b in _adjacent_pairs(records):
+        extra[(next_id, a, b)] = t0
+        next_id += 1
+    if extra:
+        records = [fr._replace(joints=fr.joints + [k for k, t0 in extra.items() if fr.t >= t0
+                                                    and k[1] in fr.ids and k[2] in fr.ids])
+                   for fr in records]
+
+    # plane
+    if o.plane is not None:
+        est = _given_plane(camera, o.plane)
+    else:
+        K = camera.K
+        ref = torch.from_numpy(records[0].contour.mean(0)).to(K)
+        depth = o.reference_depth if o.reference_depth is not None else float(torch.sqrt(K[0, 0] * K[1, 1]))
+        est = estimate_motion_plane(camera, records, reference_pixel=ref, reference_depth=depth,
+                                    min_joint_angle=o.min_joint_angle, max_tilt=o.max_tilt, min_points=o.min_points,
+                                    tilt_evidence=o.tilt_evidence)
+    if est.source == "fronto_parallel":
+        logger.warning("the motion plane's tilt is not clearly observable in this sequence (too few frames "
+                       "of rotating links, or a tilt that explains little of their length changes); using the "
+                       "plane parallel to the image")
+    deg: dict[int, set] = {}
+    for fr in records:
+        for jid, a, b in fr.joints:
+            deg.setdefault(a, set()).add(jid)
+            deg.setdefault(b, set()).add(jid)
+    middle = {pid for pid, js in deg.items() if len(js) >= 2}
+    lift = _lift(records, camera, est.plane, o, middle, dtype, device)
+    joints3d = _solve_joints(records, lift, middle)
+    rejected = {k for k in extra if k not in joints3d or _joint_discrepancy(records, lift, k, joints3d[k])
+                > o.max_joint_discrepancy}
+    if rejected:
+        records = [fr._replace(joints=[j for j in fr.joints if j not in rejected]) for fr in records]
+        for k in rejected:
+            joints3d.pop(k, None)
+    added = [{"id": k[0], "parts": [k[1], k[2]], "established_frame": t0}
+             for k, t0 in extra.items() if k not in rejected]
+    if added:
+        logger.info("added %d joint(s) that the 2D decomposition missed: %s", len(added), added)
+    return _Stage(records, est, lift, joints3d, added)
 
 
 # ----------------------------------------------------------------------------- runner
@@ -606,7 +875,8 @@ def run_sequence_camera(
     Results folder (DESIGN.md §6, with the 3D changes):
 
     - ``summary.json``: the contract's keys (parts, splits and joints of the 2D
-      decomposition), per established joint its last ``position`` ``[x, y, z]`` (pixels
+      decomposition, followed by the joints added in 3D between touching parts, with new
+      ids), per established joint its last ``position`` ``[x, y, z]`` (pixels
       and camera depth), and ``camera``: ``{"model": "perspective", "K": 3x3,
       "plane": {"normal", "point", "tilt_deg", "source"}, "reference_depth"}``.
     - ``joints.csv``: ``frame,joint,part_a,part_b,x,y,z``: ``x, y`` the image of the 3D
@@ -655,27 +925,11 @@ def run_sequence_camera(
     s2 = res2.summary
     image_size = tuple(int(v) for v in s2["image_size"])
 
-    # plane
     K = camera.K
-    if o.plane is not None:
-        est = _given_plane(camera, o.plane)
-    else:
-        ref = torch.from_numpy(records[0].contour.mean(0)).to(K)
-        depth = o.reference_depth if o.reference_depth is not None else float(torch.sqrt(K[0, 0] * K[1, 1]))
-        est = estimate_motion_plane(camera, records, reference_pixel=ref, reference_depth=depth,
-                                    min_joint_angle=o.min_joint_angle, max_tilt=o.max_tilt, min_points=o.min_points)
-    if est.source == "fronto_parallel":
-        logger.warning("the motion plane's orientation is not observable in this sequence (too few frames "
-                       "of rotating links); using the plane parallel to the image")
-    middle = set()
-    deg: dict[int, set] = {}
-    for fr in records:
-        for jid, a, b in fr.joints:
-            deg.setdefault(a, set()).add(jid)
-            deg.setdefault(b, set()).add(jid)
-    middle = {pid for pid, js in deg.items() if len(js) >= 2}
-    lift = _lift(records, camera, est.plane, o, middle, dtype, device)
-    joints3d = _solve_joints(records, lift)
+    stage = _camera_stage(records, s2["joints"], camera, o, dtype, device)
+    records, est, lift, joints3d = stage.records, stage.plane, stage.lift, stage.joints3d
+    if stage.added:
+        s2 = dict(s2, joints=list(s2["joints"]) + stage.added)
 
     # outputs
     cam = PerspectiveCamera(K.to(dtype=dtype, device=device),

@@ -57,6 +57,10 @@ class TrackerOptions:
     """Options of :class:`ArticulatedTracker` (relative to part size where it matters).
 
     thresholds: split criteria. min_age: frames a part is tracked before it may split;
+    kink_both_sides: a kink must turn the contour on both sides of the part (default True);
+    joint_clearance: no split at a kink within this many half-widths (along the axis) of
+    one of the part's joints (None, the default: no such rule; 3.5 stopped a spurious split
+    on one synthetic chain but also the real second split of short-linked fingers);
     kink_frames: 2 (default) requires the kink in the previous frame too, within 1.5
     half-widths of where it is now (1: a single frame suffices); measure_free_ends: at a
     split, move each new part's free end to where its data end (default False);
@@ -89,6 +93,7 @@ class TrackerOptions:
     min_age: int = 3
     kink_frames: int = 2
     kink_both_sides: bool = True
+    joint_clearance: float | None = None
     measure_free_ends: bool = False
     baseline_frames: int = 3
     max_parts: int = 6
@@ -608,8 +613,9 @@ class ArticulatedTracker:
             prev, part.report = part.report, rep
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
                 continue
-            if rep.split and self._near_joint(part, rep.kink_y, reach + hw):
-                continue  # the known joint's corner, seen just past the data left out around it
+            if (rep.split and o.joint_clearance is not None
+                    and self._near_joint(part, rep.kink_y, o.joint_clearance * hw)):
+                continue  # taken for the known joint's corner
             # a joint's kink persists: the previous frame saw it at the same place (a
             # single frame's kink on a thin part can be contour noise)
             persistent = (o.kink_frames <= 1 or (prev is not None and prev.kink and math.isfinite(prev.kink_y)
