@@ -61,6 +61,7 @@ from torch_artseg.geometry.rotations import angle_to_matrix
 from torch_artseg.io import contour_normals, extract_contour
 from torch_artseg.models.part import PartParams
 from torch_artseg.pipeline import run_sequence as run_sequence_2d
+from torch_artseg.pipeline_camera import _long  # a straight, flat-sided, longer model (the library's own)
 from torch_artseg.segmentation.joints import solve_joint
 
 F64 = torch.float64
@@ -146,15 +147,6 @@ def _median_shape(p: PartParams) -> PartParams:
 
     sh = p.shape
     return p._replace(shape=sh._replace(a1=med(sh.a1), a2=med(sh.a2), a3=med(sh.a3), eps=med(sh.eps)))
-
-
-def _long(p: PartParams, factor: float = 3.0) -> PartParams:
-    """A straight model ``factor`` times longer with flat sides: its ends never meet the data."""
-    a2 = p.shape.a2 * factor
-    eps = p.shape.eps.clone()
-    eps[..., -1] = 0.3
-    return p._replace(shape=p.shape._replace(a2=a2, eps=eps),
-                      deformation=p.deformation._replace(b0=torch.zeros_like(a2), b1=-a2 / 3, b2=a2 / 3))
 
 
 def _on_plane(cam, pixels: torch.Tensor) -> torch.Tensor:
