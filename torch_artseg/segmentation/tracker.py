@@ -256,6 +256,40 @@ def _frame_of(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
     return Re, ce
 
 
+def reattach_joint_end(j, side: str, child_id: int, xw: Tensor, parent: PartParams, child: PartParams,
+                       frame_of) -> None:
+    """Move end ``side`` (``"a"`` or ``"b"``) of joint ``j`` from a part that split to the
+    child ``child_id`` (params ``child``) that holds its world point ``xw (d,)``.
+
+    The joint goes to the child's end zone on its side of the child's centre, ``p_a`` /
+    ``p_b`` is re-expressed there, a filter state keeps its covariance, and the joint's
+    recorded frames (``j.frames``, tuples ``(R_a, c_a, R_b, c_b)``) are re-expressed in the
+    child's zone, which moved rigidly with the parent's zone that carried the joint.
+    ``frame_of(params, side=0) -> (R (1, d, d), c (1, d))`` is the tracker's zone frame
+    (2D: ``_frame_of``; 3D: ``tracker3d.zone_frame``). Shared by both trackers."""
+    old_side = j.side_a if side == "a" else j.side_b
+    Rp, cpz = frame_of(parent, old_side)  # the parent's zone frame that carried it
+    Rc, cc = frame_of(child)
+    new_side = 1 if float((Rc[0].T @ (xw - cc[0]))[1]) > 0 else -1
+    Rz, cz = frame_of(child, new_side)
+    local = Rz[0].T @ (xw - cz[0])
+    setattr(j, side, child_id)
+    if side == "a":
+        j.p_a, j.side_a = local, new_side
+    else:
+        j.p_b, j.side_b = local, new_side
+    if j.state is not None:
+        j.state = GaussianState(torch.cat([j.p_a, j.p_b]), j.state.P)
+    R_rel = Rp[0].T @ Rz[0]
+    t_rel = Rp[0].T @ (cz[0] - cpz[0])
+    k = 0 if side == "a" else 2
+    for n, f in enumerate(j.frames):
+        f = list(f)
+        f[k + 1] = f[k + 1] + f[k] @ t_rel
+        f[k] = f[k] @ R_rel
+        j.frames[n] = tuple(f)
+
+
 class ArticulatedTracker:
     """Active part decomposition of a planar articulated object from contour points.
 
@@ -712,40 +746,19 @@ class ArticulatedTracker:
                 if getattr(j, side) != part.id:
                     continue
                 xw = held[(j.id, side)]
-                old_side = j.side_a if side == "a" else j.side_b
-                Rp, cpz = _frame_of(p, old_side)  # the parent's zone frame that carried it
                 y_in_parent = float((R[0].T @ (xw - c[0]))[1])
                 child, cp = (pa, children[0]) if y_in_parent < kink_y else (pb, children[1])
-                Rc, cc = _frame_of(cp)
-                local = Rc[0].T @ (xw - cc[0])
-                new_side = 1 if float(local[1]) > 0 else -1
-                Rz, cz = _frame_of(cp, new_side)
-                local = Rz[0].T @ (xw - cz[0])
-                setattr(j, side, child.id)
-                if side == "a":
-                    j.p_a, j.side_a = local, new_side
-                else:
-                    j.p_b, j.side_b = local, new_side
-                j.state = None if j.state is None else GaussianState(
-                    torch.cat([j.p_a, j.p_b]), j.state.P)
-                # the child's zone moved rigidly with the parent's zone: re-express the
-                # joint's motion history in the child's frame, so it is kept
-                R_rel = Rp[0].T @ Rz[0]
-                t_rel = Rp[0].T @ (cz[0] - cpz[0])
-                k = 0 if side == "a" else 2
-                if o.restart_joint_history:
+                keep = not o.restart_joint_history
+                if not keep:
                     # the parent's zone frame need not have moved rigidly with the child
                     # (its bending zone may hold the next joint): the joint is solved
                     # again from the frames to come
                     j.frames.clear()
                     j.seen.clear()
                     j.reestimate = j.established
+                reattach_joint_end(j, side, child.id, xw, p, cp, _frame_of)
+                if not keep:
                     j.before_split = torch.cat([j.p_a, j.p_b])
-                for n, f in enumerate(j.frames):
-                    f = list(f)
-                    f[k + 1] = f[k + 1] + f[k] @ t_rel
-                    f[k] = f[k] @ R_rel
-                    j.frames[n] = tuple(f)
         Ra, ca = _frame_of(children[0], 1)
         Rb, cb = _frame_of(children[1], -1)
         self.joints.append(Joint(self._next_joint, ida, idb, t, Ra[0].T @ (knot - ca[0]), Rb[0].T @ (knot - cb[0])))

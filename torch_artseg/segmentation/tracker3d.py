@@ -79,7 +79,7 @@ from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params
 from ..tracking.ekf import GaussianState, ekf_update
 from .joints import JointSolution, solve_joint
-from .tracker import SplitEvent
+from .tracker import SplitEvent, reattach_joint_end
 
 __all__ = [
     "KinkOptions",
@@ -1271,35 +1271,13 @@ class ArticulatedTracker3D:
                 if getattr(j, side) != part.id:
                     continue
                 xw = held[(j.id, side)]
-                old_side = j.side_a if side == "a" else j.side_b
-                Rp, cpz = zone_frame(p, old_side)
                 y_in_parent = float(axis_coordinates(xw.unsqueeze(0), p)[0][0])
                 child, cp = (pa, ca) if y_in_parent < ka.y else (pb, cb)
-                Rc, cc = zone_frame(cp)
-                new_side = 1 if float((Rc[0].T @ (xw - cc[0]))[1]) > 0 else -1
-                Rz, cz = zone_frame(cp, new_side)
-                local = Rz[0].T @ (xw - cz[0])
-                setattr(j, side, child.id)
-                if side == "a":
-                    j.p_a, j.side_a = local, new_side
-                else:
-                    j.p_b, j.side_b = local, new_side
+                reattach_joint_end(j, side, child.id, xw, p, cp, zone_frame)
                 if j.prior is not None:
                     pr = list(j.prior)
-                    pr[0 if side == "a" else 1] = local
+                    pr[0 if side == "a" else 1] = j.p_a if side == "a" else j.p_b
                     j.prior = tuple(pr)
-                if j.state is not None:
-                    j.state = GaussianState(torch.cat([j.p_a, j.p_b]), j.state.P)
-                # the child's zone moved rigidly with the parent's zone: re-express the
-                # joint's motion history in the child's frame, so that it is kept
-                R_rel = Rp[0].T @ Rz[0]
-                t_rel = Rp[0].T @ (cz[0] - cpz[0])
-                k = 0 if side == "a" else 2
-                for n, f in enumerate(j.frames):
-                    f = list(f)
-                    f[k + 1] = f[k + 1] + f[k] @ t_rel
-                    f[k] = f[k] @ R_rel
-                    j.frames[n] = tuple(f)
                 # the old part was not rigid (it held a kink): an estimate not yet made
                 # starts afresh; an established one is re-estimated from the frames to come
                 if j.established:
