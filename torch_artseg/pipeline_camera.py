@@ -281,7 +281,7 @@ def _straight_axes(frames: list[_Frame], min_points: int) -> dict[tuple[int, int
     out: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
     prev: dict[int, PartParams] = {}
     for fr in frames:
-        data, masks, inits, ids = [], [], [], []
+        data, inits, ids = [], [], []
         for i, pid in enumerate(fr.ids):
             sel = fr.weights[i] > 0.5
             if int(sel.sum()) < min_points:

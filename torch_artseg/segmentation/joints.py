@@ -385,7 +385,6 @@ def solve_joint_map(
     check_same_device_dtype(R0, {"noise": noise}, "R0")
     check_shape(noise, ("*", d, d), "noise")
     check_finite(noise, "noise")
-    batch = broadcast_shapes(R0.shape[:-3], R1.shape[:-3], c0.shape[:-2], c1.shape[:-2])
     N = noise if noise.ndim >= 3 else noise.expand(T, d, d)
     if N.shape[-3] != T:
         raise ValueError(f"noise: expected (..., {T}, {d}, {d}) or ({d}, {d}), got {tuple(noise.shape)}")
