@@ -256,6 +256,15 @@ def _frame_of(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
     return Re, ce
 
 
+def _rotation_spread(R0: Tensor, R1: Tensor, mask: Tensor | None = None) -> float:
+    """Largest change (radians) of the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each)
+    from its first value, over the frames in ``mask (T,) bool`` (default all)."""
+    rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
+    if mask is not None:
+        rel = rel[mask]
+    return float(wrap_angle(rel - rel[0]).abs().max())
+
+
 def reattach_joint_end(j, side: str, child_id: int, xw: Tensor, parent: PartParams, child: PartParams,
                        frame_of) -> None:
     """Move end ``side`` (``"a"`` or ``"b"``) of joint ``j`` from a part that split to the
@@ -861,9 +870,7 @@ class ArticulatedTracker:
         R1 = torch.stack([f[2] for f in j.frames])
         c1 = torch.stack([f[3] for f in j.frames])
         seen = torch.tensor(j.seen, device=c0.device)
-        rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)[seen] if int(seen.sum()) >= 3 else \
-            matrix_to_angle(R0.transpose(-1, -2) @ R1)
-        spread = float(wrap_angle(rel - rel[0]).abs().max())
+        spread = _rotation_spread(R0, R1, seen if int(seen.sum()) >= 3 else None)
         if spread < o.joint_min_rotation and prior is None:
             return None
         noise, prec, _ = self._joint_noise(j, R0, R1)
@@ -911,10 +918,8 @@ class ArticulatedTracker:
                     if j.established_frame is None:
                         j.established_frame = t
                     if j.reestimate:
-                        R0 = torch.stack([f[0] for f in j.frames])
-                        R1 = torch.stack([f[2] for f in j.frames])
-                        rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
-                        j.reestimate = float(wrap_angle(rel - rel[0]).abs().max()) < o.joint_min_rotation
+                        j.reestimate = _rotation_spread(torch.stack([f[0] for f in j.frames]),
+                                                        torch.stack([f[2] for f in j.frames])) < o.joint_min_rotation
                     continue
                 if not j.established:
                     continue
