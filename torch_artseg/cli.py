@@ -182,11 +182,16 @@ def _fmt_xy(xy) -> str:
     return f"({xy[0]:.1f}, {xy[1]:.1f})"
 
 
-def _print_summary(result, out: Path) -> None:
+def _fmt_xyz(xyz) -> str:
+    if not xyz or any(v is None for v in xyz):
+        return "n/a"
+    return "({:.3g}, {:.3g}, {:.3g})".format(*xyz)
+
+
+def _print_run(result, out: Path, *, what: str, position, files: str) -> None:
+    """The short summary of a run: parts, splits, joints (``position(xy_or_xyz) -> str``)."""
     s = result.summary
-    w, h = s["image_size"]
-    print(f"{PROG}: fitted {s['frames']} frames ({w}x{h}) in {result.seconds:.1f} s "
-          f"({result.frames_per_second:.2f} frames/s)")
+    print(f"{PROG}: fitted {what} in {result.seconds:.1f} s ({result.frames_per_second:.2f} frames/s)")
     ids = ", ".join(str(p["id"]) for p in s["parts"])
     print(f"  parts: {len(s['parts'])}" + (f" (ids {ids})" if ids else ""))
     if s["splits"]:
@@ -198,10 +203,17 @@ def _print_summary(result, out: Path) -> None:
         for j in s["joints"]:
             a, b = j["parts"]
             print(f"  joint {j['id']}: parts {a}-{b}, established at frame {j['established_frame']}, "
-                  f"last position {_fmt_xy(j.get('position'))} px")
+                  f"last position {position(j.get('position'))}")
     else:
         print("  joints: none established")
-    print(f"  results: {out}/ (summary.json, parts.csv, joints.csv, labels/, overlay/)")
+    print(f"  results: {out}/ ({files})")
+
+
+def _print_summary(result, out: Path) -> None:
+    s = result.summary
+    w, h = s["image_size"]
+    _print_run(result, out, what=f"{s['frames']} frames ({w}x{h})", position=lambda xy: f"{_fmt_xy(xy)} px",
+               files="summary.json, parts.csv, joints.csv, labels/, overlay/")
 
 
 # ----------------------------------------------------------------------------- commands
@@ -221,26 +233,8 @@ def _is_point_cloud_input(path: str) -> bool:
 
 
 def _print_summary3d(result, out: Path) -> None:
-    s = result.summary
-    print(f"{PROG}: fitted {s['frames']} point clouds in {result.seconds:.1f} s "
-          f"({result.frames_per_second:.2f} frames/s)")
-    ids = ", ".join(str(p["id"]) for p in s["parts"])
-    print(f"  parts: {len(s['parts'])}" + (f" (ids {ids})" if ids else ""))
-    if s["splits"]:
-        for sp in s["splits"]:
-            print(f"  split: frame {sp['frame']}: part {sp['part']} -> parts {sp['into'][0]}, {sp['into'][1]}")
-    else:
-        print("  splits: none")
-    if s["joints"]:
-        for j in s["joints"]:
-            a, b = j["parts"]
-            xyz = j.get("position")
-            pos = "n/a" if not xyz or any(v is None for v in xyz) else "({:.3g}, {:.3g}, {:.3g})".format(*xyz)
-            print(f"  joint {j['id']}: parts {a}-{b}, established at frame {j['established_frame']}, "
-                  f"last position {pos}")
-    else:
-        print("  joints: none established")
-    print(f"  results: {out}/ (summary.json, parts.csv, joints.csv, labels/*.npy, overlay/)")
+    _print_run(result, out, what=f"{result.summary['frames']} point clouds", position=_fmt_xyz,
+               files="summary.json, parts.csv, joints.csv, labels/*.npy, overlay/")
 
 
 def _cmd_fit3d(args) -> int:
