@@ -182,6 +182,17 @@ def auto_spacing(perimeter: float) -> float:
     return float(min(max(perimeter / SPACING_DIVISOR, lo), hi))
 
 
+def _record_failure(writer: ResultsWriter, summary: Callable[..., dict], exc: BaseException,
+                   log: logging.Logger) -> None:
+    """Write a run's failure into its ``summary.json`` (``summary(error=...)``, the
+    exception's type and message) without ever masking ``exc``: an error while writing is
+    logged on ``log`` instead. Shared by the 2D, 3D and camera runners."""
+    try:
+        writer.write_summary(summary(error=f"{type(exc).__name__}: {exc}"))
+    except Exception:  # never mask the original error
+        log.exception("could not write the summary after an error")
+
+
 def _perimeter(points: np.ndarray) -> float:
     d = np.diff(np.concatenate([points, points[:1]], axis=0), axis=0)
     return float(np.linalg.norm(d, axis=1).sum())
@@ -502,10 +513,7 @@ def run_sequence(
         raise
     except BaseException as exc:
         output.drain(quiet=True)
-        try:
-            writer.write_summary(summary(error=f"{type(exc).__name__}: {exc}"))
-        except Exception:  # never mask the original error
-            logger.exception("could not write the summary after an error")
+        _record_failure(writer, summary, exc, logger)
         raise
     finally:
         output.close()

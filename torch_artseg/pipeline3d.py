@@ -40,7 +40,7 @@ import torch
 
 from .io import InputError, ResultsWriter, draw_overlay, part_color
 from .models.part import PartModel
-from .pipeline import _frame_label, summary_dict
+from .pipeline import _frame_label, _record_failure, summary_dict
 from .segmentation.tracker3d import ArticulatedTracker3D, FrameState3D, Tracker3DOptions
 
 __all__ = [
@@ -326,10 +326,7 @@ def run_point_cloud_sequence(
         writer.write_summary(summary(error=str(exc)))
         raise
     except BaseException as exc:
-        try:
-            writer.write_summary(summary(error=f"{type(exc).__name__}: {exc}"))
-        except Exception:  # never mask the original error
-            logger.exception("could not write the summary after an error")
+        _record_failure(writer, summary, exc, logger)
         raise
     final = summary()
     writer.write_summary(final)

@@ -83,7 +83,7 @@ from .fitting.projected import MotionPlane, fit_part_projected, init_projected
 from .geometry.projection import PerspectiveCamera
 from .io import InputError, ResultsWriter, Segmenter, draw_overlay
 from .models.part import PartParams, Shape, cat_params, contour_u_even, part_points
-from .pipeline import _as_source, run_sequence
+from .pipeline import _as_source, _record_failure, run_sequence
 from .pipeline3d import PART_COLUMNS_3D, _joint_rows, _part_rows
 from .segmentation.joints import link_point_noise, solve_joint_robust
 from .segmentation.tracker import FrameState, TrackerOptions
@@ -1008,10 +1008,7 @@ def run_sequence_camera(
             if progress is not None:
                 progress(n_frames + t, 2 * n_frames)
     except BaseException as exc:
-        try:
-            writer.write_summary(summary(error=f"{type(exc).__name__}: {exc}"))
-        except Exception:  # never mask the original error
-            logger.exception("could not write the summary after an error")
+        _record_failure(writer, summary, exc, logger)
         raise
     final = summary()
     writer.write_summary(final)
