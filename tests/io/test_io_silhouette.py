@@ -152,3 +152,68 @@ def test_adjacent_edge_contrast_follows_a_dark_rim():
     assert (adj & ~inside).sum() < 0.05 * inside.sum()
     with pytest.raises(ValueError, match="edge_contrast"):
         Segmenter(edge_contrast="max")
+
+
+def _shaded_cylinder(bg_rgb, albedo, *, ambient=0.3, light=(0.0, -0.5), seed=0, noise=4 / 255, blur=0.7):
+    """A horizontal cylinder (radius 8 px) lit by one directional light: Lambert shading, so
+    the side away from the light falls to ``ambient * albedo`` at the rim."""
+    rng = np.random.default_rng(seed)
+    h, w = 100, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    r = 8.0
+    t = (yy - 50.0) / r
+    inside = (np.abs(t) < 1.0) & (xx > 20) & (xx < 140)
+    ny, nz = np.clip(t, -1, 1), np.sqrt(np.clip(1 - t * t, 0, 1))
+    lx, ly = light
+    lz = np.sqrt(max(0.0, 1 - lx * lx - ly * ly))
+    ndl = np.clip(ny * ly + nz * lz, 0.0, 1.0)
+    img = np.empty((h, w, 3))
+    img[:] = bg_rgb
+    img[inside] = np.asarray(albedo) * (ambient + (1 - ambient) * ndl[inside])[:, None]
+    img = cv2.GaussianBlur(img, (0, 0), blur)
+    img = np.clip(img + rng.normal(0, noise, img.shape), 0, 1)
+    return (img * 255).round().astype(np.uint8), inside
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shaded_rim_recovers_the_dark_side(seed):
+    """Lit from above, the cylinder's lower rim is its albedo times the ambient light, a few
+    noise levels off a dark background of another hue: unmixed as shaded object (not as
+    object-background blend), it joins the silhouette; the lit side's edge does not move."""
+    frame, inside = _shaded_cylinder((0.2, 0.21, 0.13), (0.93, 0.73, 0.48), seed=seed)
+    on = Segmenter().segment(frame).mask
+    off = Segmenter(shaded_rim=False).segment(frame).mask
+    rec = lambda m: (m & inside).sum() / inside.sum()  # noqa: E731
+    spill = lambda m: (m & ~inside).sum() / inside.sum()  # noqa: E731
+    assert rec(off) < 0.93  # the dark rim is lost without it
+    assert rec(on) > rec(off) + 0.03
+    assert rec(on) > 0.95
+    assert spill(on) < 0.04
+    upper = np.zeros_like(inside)
+    upper[:50] = True  # the lit side: same edge
+    assert ((on ^ off) & upper).sum() <= 0.01 * inside.sum()
+
+
+def test_shaded_rim_off_when_the_object_has_the_background_hue():
+    """A grey cylinder on a grey background: the shading line passes through the background
+    colour, shade cannot be told from background there, and nothing is added."""
+    frame, inside = _shaded_cylinder((0.3, 0.3, 0.3), (0.9, 0.9, 0.9), seed=4)
+    on = Segmenter().segment(frame).mask
+    off = Segmenter(shaded_rim=False).segment(frame).mask
+    assert (on ^ off).sum() <= 0.005 * inside.sum()
+
+
+def test_shaded_rim_leaves_a_flat_blurred_edge():
+    """An unshaded bar blurred by the optics: its edge pixels are object-background blends,
+    so the rim growth adds nothing."""
+    rng = np.random.default_rng(7)
+    h, w = 100, 160
+    img = np.full((h, w, 3), (0.15, 0.3, 0.2))
+    inside = np.zeros((h, w), bool)
+    inside[40:60, 20:140] = True
+    img[inside] = (0.8, 0.5, 0.3)
+    img = np.clip(cv2.GaussianBlur(img, (0, 0), 1.2) + rng.normal(0, 4 / 255, img.shape), 0, 1)
+    frame = (img * 255).round().astype(np.uint8)
+    on = Segmenter().segment(frame).mask
+    off = Segmenter(shaded_rim=False).segment(frame).mask
+    assert (on ^ off).sum() <= 0.005 * inside.sum()

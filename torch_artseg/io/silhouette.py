@@ -157,6 +157,15 @@ class Segmenter:
             ``"interior"`` (default), a Gaussian average over the object's interior (sigma at
             least 3 px); ``"adjacent"``, the interior within 3 px of the edge, which follows a
             rim darker than the middle (shaded cylinders) and moves such edges outwards.
+        shaded_rim: take back the dark, shaded rim of a curved object (default True). A
+            shaded surface keeps its colour's chromaticity and loses brightness (``s * c``
+            for the local object colour ``c``), whereas a pixel that mixes object and
+            background lies between them (``b + a (c - b)``). A pixel next to the object
+            joins it when its colour, averaged along its ring around the object, is nearer
+            the shading line than the mixing line, differs from the background by more than
+            ``weak_threshold`` (default 4) noise units of that average, and is not shadow;
+            at most 3 rings are added. Off where the object's colour and the background's
+            have the same chromaticity (a shading line through the background).
     """
 
     def __init__(
@@ -173,10 +182,12 @@ class Segmenter:
         contrast_fraction: float = 0.5,
         weak_threshold: float | None = 4.0,
         edge_contrast: str = "interior",
+        shaded_rim: bool = True,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
         self.edge_contrast = edge_contrast
+        self.shaded_rim = bool(shaded_rim)
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
         self.contrast_fraction = contrast_fraction
@@ -483,6 +494,8 @@ class Segmenter:
         mask = (((score > 0.5) & (region > 0)) | (core > 0)).astype(np.uint8)
         if self.weak_threshold is not None:
             mask = self._grow_faint(mask, z, score, img, bg)
+        if self.shaded_rim:
+            mask = self._grow_shaded(mask, score, img, bg)
         mask, big = _keep_components(mask, self.keep_ratio)
         if self.fill_holes:
             mask = _fill_holes(mask)
@@ -569,9 +582,91 @@ class Segmenter:
             faint_edge = (near > 0) & (near < 6.0 * wt)
         return grown
 
+    def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray) -> np.ndarray:
+        """Add the object's shaded rim (see ``shaded_rim``), in the object's bounding box."""
+        h, w = mask.shape
+        bx, by, bw, bh = cv2.boundingRect(mask)
+        m = 8
+        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        box = (slice(y0, y1), slice(x0, x1))
+        grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(img[box]),
+                                 np.ascontiguousarray(bg[box]), self._noise,
+                                 min_distance=4.0 if self.weak_threshold is None else float(self.weak_threshold),
+                                 shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
+        out = mask.copy()
+        out[box] = grown
+        added = (out > 0) & (mask == 0)
+        np.putmask(score, added, np.maximum(score, np.float32(0.55)))
+        return out
+
     def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
         """Segment one frame; returns the ``bool (H, W)`` mask (see :meth:`segment`)."""
         return self.segment(frame, name=name).mask
+
+
+def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
+                     min_distance: float, shadow_ratio: float | None, kernel: np.ndarray,
+                     rings: int = 3, sigma: float = 1.5) -> np.ndarray:
+    """Grow ``mask (h, w) uint8`` by the pixels of the object's shaded rim, one ring at a time.
+
+    All colours are compared in noise units (``noise (3,)`` per channel). ``c``: the local
+    object colour, a Gaussian average (``2 sigma`` px) of the object's interior. A ring
+    pixel's colour ``f`` is its Gaussian average (``sigma`` px) over the same ring only (so
+    it never mixes object and background across the edge), with the noise of that average.
+    It is unmixed as ``f = (1 - a) b + a s c`` (coverage ``a``, shade ``s``) and joins the
+    object when ``a > 0.5``, ``0 <= s <= 1.5``, ``f`` is more than ``min_distance`` noise
+    units from ``b`` and that fit is closer than the background's shadow line.
+    """
+    wts = (1.0 / noise.astype(np.float32)).reshape(1, 1, 3)
+    imgw = img * wts
+    core = cv2.erode(mask, kernel)
+    if not core.any():
+        return mask
+    cf = core.astype(np.float32)
+    den_c = cv2.GaussianBlur(cf, (0, 0), 2.0 * sigma)
+    num_c = cv2.GaussianBlur(imgw * cf[..., None], (0, 0), 2.0 * sigma)
+    g = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma)) + 1, sigma).astype(np.float32)
+    g2 = (g * g).astype(np.float32)
+    wts1 = wts.reshape(1, 3)
+    grown = mask.copy()
+    for _ in range(rings):
+        ring = ((cv2.dilate(grown, kernel) > 0) & (grown == 0) & (den_c > 1e-3)).astype(np.float32)
+        ys, xs = np.nonzero(ring)
+        if len(ys) == 0:
+            break
+        den = cv2.sepFilter2D(ring, -1, g, g)[ys, xs]
+        den2 = cv2.sepFilter2D(ring, -1, g2, g2)[ys, xs]
+        f = cv2.sepFilter2D(imgw * ring[..., None], -1, g, g)[ys, xs] / np.maximum(den, 1e-6)[:, None]
+        scale = np.sqrt(np.maximum(den2, 1e-12)) / np.maximum(den, 1e-6)  # noise of the average
+        c = num_c[ys, xs] / np.maximum(den_c[ys, xs], 1e-6)[:, None]
+        b = bg[ys, xs] * wts1
+        d = f - b
+        bb = (b * b).sum(-1)
+        bc = (b * c).sum(-1)
+        cc = (c * c).sum(-1)
+        # the background's own distance to the shading line {s c}: shade and background
+        # cannot be told apart where the object's chromaticity is the background's
+        d_bg_line = np.sqrt(np.maximum(bb - bc * bc / np.maximum(cc, 1e-12), 0.0))
+        rb = (d * b).sum(-1)
+        rc = (d * c).sum(-1)
+        det = bb * cc - bc * bc
+        ok_det = det > 1e-6 * bb * cc
+        det = np.where(ok_det, det, 1.0)
+        a = (-rb * cc + bc * rc) / det  # coverage
+        beta = (-bc * rb + bb * rc) / det  # coverage * shade
+        ok = (ok_det & (np.linalg.norm(d, axis=-1) > min_distance * scale) & (a > 0.5)
+              & (beta >= 0.0) & (beta <= 1.5 * a) & (d_bg_line > min_distance * scale))
+        if shadow_ratio is not None:
+            # a darkening of the background that keeps its chromaticity is a shadow
+            nb = np.sqrt(bb)
+            t = np.clip((f * b).sum(-1) / np.maximum(nb, 1e-6), shadow_ratio * nb, nb)
+            d_shadow = np.linalg.norm(f - (t / np.maximum(nb, 1e-6))[:, None] * b, axis=-1)
+            fit = np.linalg.norm(d + a[:, None] * b - beta[:, None] * c, axis=-1)
+            ok &= fit < d_shadow
+        if not ok.any():
+            break
+        grown[ys[ok], xs[ok]] = 1
+    return grown
 
 
 def segment_foreground(frame: np.ndarray, *, name: str | None = None, **options) -> np.ndarray:
