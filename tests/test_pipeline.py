@@ -177,6 +177,23 @@ def test_given_masks_label_exactly_the_mask(seq, tmp_path):
         np.testing.assert_array_equal(lab > 0, masks[i])
 
 
+def test_clear_frames_label_every_silhouette_pixel(seq, tmp_path):
+    """A spur of the silhouette that no part's capsule reaches (a rough fit of a bend, a
+    bump) still belongs to the object when no occluder is seen: it gets its nearest part."""
+    masks = []
+    for i in range(3):
+        m = seq.labels[i] > 0
+        ys, xs = np.nonzero(m)
+        y0, x0 = int(ys.min()), int(xs[ys == ys.min()].mean())
+        m = m.copy()
+        m[max(y0 - 25, 0):y0 + 1, x0 - 1:x0 + 2] = True  # a thin spur, 25 px long
+        masks.append(m)
+    run_sequence(seq.frames[:3], tmp_path / "out", masks=masks, options=FAST, spacing=2.0)
+    for i in range(3):
+        lab = read_label(tmp_path / "out" / "labels" / f"{i:04d}.png")
+        np.testing.assert_array_equal(lab > 0, masks[i])
+
+
 def test_failing_frame_keeps_earlier_outputs(seq, tmp_path):
     frames = seq.frames[:5].copy()
     frames[3] = 90  # a blank frame: no object

@@ -11,7 +11,9 @@ frame,
    (:func:`torch_artseg.io.extract_contour`, using the segmenter's continuous score);
 3. feeds it to :class:`~torch_artseg.segmentation.tracker.ArticulatedTracker`
    (fit, monitor, split, joints);
-4. writes ``labels/NNNN.png`` and ``overlay/NNNN.png``, appends the frame's rows to
+4. labels the silhouette's pixels with the nearest part (:func:`~torch_artseg.segmentation.labels.label_pixels`;
+   where an occluder is cut out, only pixels near a part's capsule), writes
+   ``labels/NNNN.png`` and ``overlay/NNNN.png``, appends the frame's rows to
    ``parts.csv`` and ``joints.csv`` and rewrites ``summary.json`` (all atomically, via
    :class:`torch_artseg.io.ResultsWriter`).
 
@@ -489,14 +491,22 @@ def run_sequence(
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)),
                                      occluded=merged)
                 outlines = _outlines(state, outline_points)
-                labels = label_pixels(visible, capsules(state.params, [p.id for p in state.parts], state.joints),
-                                      fill=masks is None and not merged)
+                caps = capsules(state.params, [p.id for p in state.parts], state.joints)
+                near = label_pixels(visible, caps, fill=masks is None and not merged)
+                labels = near
+                if not merged:
+                    # no occluder in the silhouette: all of it is the object, and a pixel
+                    # that no capsule reaches (a bend the model follows only roughly)
+                    # still belongs to its nearest part
+                    rest = visible & (near == 0)
+                    if rest.any():
+                        labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
             if masks is None and not merged:
-                occlusion.learn(frame, labels > 0)
+                occlusion.learn(frame, near > 0)
             if on_frame is not None:
                 on_frame(t, state, pts, labels)
             n_done = t + 1
