@@ -568,13 +568,17 @@ class Segmenter:
             if not ring.any():
                 break
             outside = (grown == 0).astype(np.float32)
-            wsum = cv2.sepFilter2D(outside, -1, g, g)
-            part = cv2.sepFilter2D(diff * outside[..., None], -1, g, g)
+            ys, xs = np.nonzero(ring)
+            wsum = cv2.sepFilter2D(outside, -1, g, g)[ys, xs]
+            part = cv2.sepFilter2D(diff * outside[..., None], -1, g, g)[ys, xs]
             # outside-only sum (conservative next to the object: the missing weight counts as 0)
-            zs = np.sqrt(np.square(part / noise_s.reshape(1, 1, 3)).sum(-1))
-            mean = part / np.maximum(wsum, np.float32(1e-3))[..., None]
-            _, shadow_s = self._distance(np.ascontiguousarray(bg + mean), bg, noise_s)
-            ring &= (zs > wt) & ~shadow_s
+            zs = np.sqrt(np.square(part / noise_s.reshape(1, 3)).sum(-1))
+            mean = part / np.maximum(wsum, np.float32(1e-3))[:, None]
+            b = bg[ys, xs]
+            keep = zs > wt
+            if self.shadow_ratio is not None:
+                keep &= ~_shadow_flags(b + mean, b, noise_s, self.shadow_ratio)
+            ring[ys[~keep], xs[~keep]] = False
             if not ring.any():
                 break
             grown[ring] = 1
@@ -602,6 +606,19 @@ class Segmenter:
     def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
         """Segment one frame; returns the ``bool (H, W)`` mask (see :meth:`segment`)."""
         return self.segment(frame, name=name).mask
+
+
+def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float) -> np.ndarray:
+    """Shadow test of :meth:`Segmenter._distance` for colours ``f, b (N, 3)``: ``f`` is
+    ``b`` darkened by a ratio in ``[ratio, 1]`` with its chromaticity kept. ``(N,)`` bool."""
+    wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+    fb = (f * b * wts).sum(-1)
+    bb = (b * b * wts).sum(-1) + np.float32(1e-12)
+    ff = (f * f * wts).sum(-1)
+    alpha = fb / bb
+    cd2 = ff - fb * alpha
+    chroma_ok = (cd2 <= 16.0) | (cd2 <= np.float32(0.04**2) * (alpha * alpha) * bb)
+    return (alpha >= ratio) & (alpha <= 1.0) & chroma_ok
 
 
 def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
