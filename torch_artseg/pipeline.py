@@ -414,49 +414,55 @@ def run_sequence(
     writer.write_summary(summary())
     output = _BackgroundWriter()
     it = iter(source)
+
+    def load(t: int):
+        """Read frame ``t`` and separate the object (step 1): ``(frame, mask, score,
+        background)``; runs on the reader thread, frame after frame in order."""
+        label = _frame_label(t, names)
+        try:
+            _, frame = next(it)
+        except StopIteration:
+            raise InputError(f"frame {t}: the input ended after {t} frames but reported {n_frames}") from None
+        except InputError as exc:
+            raise InputError(f"frame {t}: {exc}") from None
+        frame = np.asarray(frame)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise InputError(f"frame {label}: expected a uint8 RGB image (H, W, 3), got {frame.dtype} {frame.shape}")
+        if frame.shape[:2] != (h, w):
+            raise InputError(
+                f"frame {label} has size {frame.shape[1]}x{frame.shape[0]} (WxH) but the "
+                f"sequence's frames are {w}x{h}; all frames must have the same size"
+            )
+        if masks is not None:
+            try:
+                mask = np.asarray(masks[t]) != 0
+            except InputError as exc:
+                raise InputError(f"frame {t}: {exc}") from None
+            if mask.shape != (h, w):
+                raise InputError(f"mask of frame {label} has shape {mask.shape}; expected ({h}, {w})")
+            if not mask.any():
+                raise InputError(f"no object in frame {label}: its mask is empty")
+            return frame, mask, None, None
+        s = seg.segment(frame, name=label)
+        return frame, s.mask, s.score, s.background
+
+    # reading and separating the next frames (OpenCV and NumPy, which release the GIL)
+    # overlaps with the tracker's work on this one
+    reader = _Prefetch(load, n_frames)
     try:
         for t in range(n_frames):
             label = _frame_label(t, names)
             try:
-                try:
-                    _, frame = next(it)
-                except StopIteration:
-                    raise InputError(
-                        f"frame {t}: the input ended after {t} frames but reported {n_frames}"
-                    ) from None
-                except InputError as exc:
-                    raise InputError(f"frame {t}: {exc}") from None
-                frame = np.asarray(frame)
-                if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-                    raise InputError(
-                        f"frame {label}: expected a uint8 RGB image (H, W, 3), got "
-                        f"{frame.dtype} {frame.shape}"
-                    )
-                if frame.shape[:2] != (h, w):
-                    raise InputError(
-                        f"frame {label} has size {frame.shape[1]}x{frame.shape[0]} (WxH) but the "
-                        f"sequence's frames are {w}x{h}; all frames must have the same size"
-                    )
+                frame, mask, score, background = reader.get(t)
                 # 1. silhouette
                 if masks is not None:
-                    try:
-                        mask = np.asarray(masks[t]) != 0
-                    except InputError as exc:
-                        raise InputError(f"frame {t}: {exc}") from None
-                    if mask.shape != (h, w):
-                        raise InputError(
-                            f"mask of frame {label} has shape {mask.shape}; expected ({h}, {w})"
-                        )
-                    if not mask.any():
-                        raise InputError(f"no object in frame {label}: its mask is empty")
-                    score, visible = None, mask
+                    visible = mask
                 else:
-                    s = seg.segment(frame, name=label)
                     # an occluder in front of the object joins the silhouette: while pixels
                     # of a colour foreign to the object's (learnt so far) are found in it, cut
                     # them out, fit the largest remaining piece and label all visible pieces
-                    occ = occlusion.step(frame, s.mask, background=s.background)
-                    mask, visible, score, merged = occ.mask, occ.visible, s.score, occ.occluded
+                    occ = occlusion.step(frame, mask, background=background)
+                    mask, visible, merged = occ.mask, occ.visible, occ.occluded
                 # 2. contour
                 if spacing is None:
                     pts = extract_contour(mask, score=score, spacing=1.0)
@@ -526,6 +532,7 @@ def run_sequence(
         _record_failure(writer, summary, exc, logger)
         raise
     finally:
+        reader.close()
         output.close()
     final = summary()
     writer.write_summary(final)
@@ -543,6 +550,33 @@ def _write_outputs(writer: ResultsWriter, t: int, labels: np.ndarray, overlay: n
     writer.add_part_rows(part_rows)
     writer.add_joint_rows(joint_rows)
     writer.write_summary(summary)
+
+
+class _Prefetch:
+    """Runs ``load(t)`` for ``t = 0 .. n - 1`` in order on one background thread, up to
+    ``depth`` frames ahead of :meth:`get`; an error of ``load(t)`` is raised by ``get(t)``."""
+
+    def __init__(self, load: Callable[[int], Any], n: int, depth: int = 2) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="artseg-reader")
+        self._load, self._n = load, n
+        self._futures = {t: self._pool.submit(load, t) for t in range(min(depth, n))}
+        self._next = len(self._futures)
+
+    def get(self, t: int) -> Any:
+        fut = self._futures.pop(t)
+        try:
+            return fut.result()
+        finally:
+            if self._next < self._n:
+                self._futures[self._next] = self._pool.submit(self._load, self._next)
+                self._next += 1
+
+    def close(self) -> None:
+        for fut in self._futures.values():
+            fut.cancel()
+        self._pool.shutdown(wait=True)
 
 
 class _BackgroundWriter:
