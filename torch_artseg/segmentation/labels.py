@@ -58,6 +58,8 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     for s in segments:
         if not 1 <= int(s.part) <= 255:
             raise ValueError(f"part id: expected 1..255, got {s.part}")
+    if np.isfinite(margin):
+        return _label_windows(m, segments, float(margin), fill, out)
     if fill:
         h, w = m.shape
         lo = np.full(2, np.inf)
@@ -82,11 +84,7 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
         v = s.vertices()
         dist2 = np.full(len(p), np.inf)
         for a, b in zip(v[:-1], v[1:]):
-            abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
-            qx, qy = px - float(a[0]), py - float(a[1])
-            t = np.clip((qx * abx + qy * aby) * (1.0 / max(abx * abx + aby * aby, 1e-12)), 0.0, 1.0)
-            dx, dy = qx - t * abx, qy - t * aby
-            np.minimum(dist2, dx * dx + dy * dy, out=dist2)
+            np.minimum(dist2, _segment_dist2(px, py, a, b), out=dist2)
         d = (np.sqrt(dist2) - float(s.half_width)) / max(float(s.half_width), 1e-12)  # in half-widths
         better = d < best
         best[better] = d[better]
@@ -95,6 +93,65 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     if fill:
         lab[~inside_mask & (best > 0.0)] = 0  # outside the mask: only the capsules' interior
     out[ys, xs] = lab
+    return out
+
+
+def _segment_dist2(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distance of the points ``(px, py)`` (broadcasting arrays) to the segment ``a b``."""
+    abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
+    qx, qy = px - float(a[0]), py - float(a[1])
+    t = np.clip((qx * abx + qy * aby) * (1.0 / max(abx * abx + aby * aby, 1e-12)), 0.0, 1.0)
+    dx, dy = qx - t * abx, qy - t * aby
+    return dx * dx + dy * dy
+
+
+def _label_windows(m: np.ndarray, segments: Sequence[AxisSegment], margin: float, fill: bool,
+                   out: np.ndarray) -> np.ndarray:
+    """:func:`label_pixels` for a finite margin: a pixel farther than ``(1 + margin)``
+    half-widths from a capsule's axis cannot take its label, so each axis segment is
+    measured only in its own window of the image (the labels are the same)."""
+    h, w = m.shape
+    ys, xs = np.nonzero(m)
+    if len(ys) == 0 and not fill:
+        return out
+    lo = np.array([xs.min(), ys.min()], float) if len(ys) else np.full(2, np.inf)
+    hi = np.array([xs.max(), ys.max()], float) if len(ys) else np.full(2, -np.inf)
+    if fill:
+        for s in segments:
+            v = s.vertices()
+            lo = np.minimum(lo, v.min(0) - s.half_width - 1)
+            hi = np.maximum(hi, v.max(0) + s.half_width + 1)
+    x0, y0 = np.clip(np.floor(lo), 0, [w - 1, h - 1]).astype(int)
+    x1, y1 = np.clip(np.ceil(hi), 0, [w - 1, h - 1]).astype(int)
+    gx = np.arange(x0, x1 + 1, dtype=np.float64)[None, :]
+    gy = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
+    best = np.full((y1 - y0 + 1, x1 - x0 + 1), np.inf)
+    lab = np.zeros(best.shape, dtype=np.uint8)
+    for s in segments:
+        v = s.vertices()
+        hw = float(s.half_width)
+        reach = (1.0 + margin) * hw + 1.0
+        dist2 = np.full(best.shape, np.inf)
+        for a, b in zip(v[:-1], v[1:]):
+            wx0 = max(int(np.floor(min(a[0], b[0]) - reach)) - x0, 0)
+            wx1 = min(int(np.ceil(max(a[0], b[0]) + reach)) - x0 + 1, best.shape[1])
+            wy0 = max(int(np.floor(min(a[1], b[1]) - reach)) - y0, 0)
+            wy1 = min(int(np.ceil(max(a[1], b[1]) + reach)) - y0 + 1, best.shape[0])
+            if wx0 >= wx1 or wy0 >= wy1:
+                continue
+            win = (slice(wy0, wy1), slice(wx0, wx1))
+            np.minimum(dist2[win], _segment_dist2(gx[:, wx0:wx1], gy[wy0:wy1], a, b), out=dist2[win])
+        d = (np.sqrt(dist2) - hw) / max(hw, 1e-12)  # in half-widths
+        better = d < best
+        best[better] = d[better]
+        lab[better] = int(s.part)
+    lab[best > margin] = 0
+    inside = m[y0:y1 + 1, x0:x1 + 1]
+    if fill:
+        lab[~inside & (best > 0.0)] = 0  # outside the mask: only the capsules' interior
+    else:
+        lab[~inside] = 0
+    out[y0:y1 + 1, x0:x1 + 1] = lab
     return out
 
 
