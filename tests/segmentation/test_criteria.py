@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torch_artseg.segmentation.criteria import (SplitThresholds, contour_turning, evaluate_split,
-                                                kink_strength)
+                                                kink_profile, kink_strength)
 
 
 def _polyline(vertices, spacing=1.0):
@@ -92,3 +92,45 @@ def test_kink_on_one_side_only_is_no_kink_with_sides():
     sb = bent[:, 1] > bent[:, 0].clamp_min(0) * math.tan(ang)
     t3, y3 = kink_strength(bent, yb, b1=-30.0, b2=30.0, half_length=60.0, half_width=hw, side=sb)
     assert t3 > math.radians(20) and abs(y3) < 2 * hw
+
+
+def _bent_bar(hw, angles, seg=50.0):
+    """Outline of a bar of half-width ``hw`` whose centreline is straight pieces of length
+    ``seg`` turning by ``angles`` (radians) at each joint; returns points and centreline y."""
+    import numpy as np
+
+    heads = np.cumsum([0.0] + list(angles))
+    c = [np.zeros(2)]
+    for h in heads:
+        c.append(c[-1] + seg * np.array([np.sin(h), np.cos(h)]))
+    c = np.array(c)
+    left, right = [], []
+    for k in range(len(c)):
+        d_in, d_out = heads[max(k - 1, 0)], heads[min(k, len(heads) - 1)]
+        h = 0.5 * (d_in + d_out)  # mitre direction at the vertex
+        n = np.array([np.cos(h), -np.sin(h)])
+        w = hw / np.cos(0.5 * (d_out - d_in))
+        left.append(c[k] + w * n)
+        right.append(c[k] - w * n)
+    poly = _polyline([tuple(v) for v in left + right[::-1]])
+    return poly, poly[:, 1] - float(c[:, 1].mean())
+
+
+def test_kink_profile_sees_both_joints_of_a_two_joint_bend():
+    """A part spanning two joints (a 3-link chain not yet split) turns at both: the profile
+    holds a kink at each, the strongest is kink_strength's."""
+    hw = 8.0
+    pts, y = _bent_bar(hw, [math.radians(35), math.radians(-30)])
+    prof = kink_profile(pts, y, b1=-60.0, b2=60.0, half_length=85.0, half_width=hw)
+    assert prof.shape == y.shape
+    strong = prof >= math.radians(12)
+    ys = y[strong]
+    # two clusters, about one link length apart
+    assert float(ys.max() - ys.min()) > 35.0
+    t, ky = kink_strength(pts, y, b1=-60.0, b2=60.0, half_length=85.0, half_width=hw)
+    assert t == pytest.approx(float(prof.max()))
+    assert float(y[int(prof.argmax())]) == pytest.approx(ky)
+    # outside the bending zone: -1, and no zone at all gives (0, nan)
+    assert torch.all(prof[(y < -61.0 - hw) | (y > 61.0 + hw)] == -1.0)
+    t0, y0 = kink_strength(pts, y + 1000.0, b1=-60.0, b2=60.0, half_length=85.0, half_width=hw)
+    assert t0 == 0.0 and math.isnan(y0)

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from .._checks import check_floating, check_shape
 
-__all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_strength", "evaluate_split"]
+__all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_profile", "kink_strength", "evaluate_split"]
 
 
 @dataclass(frozen=True)
@@ -104,10 +104,10 @@ def contour_turning(points: Tensor, window: float) -> Tensor:
     return torch.atan2(cross, dot)
 
 
-def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_length: float,
-                  half_width: float, thresholds: SplitThresholds = SplitThresholds(),
-                  weights: Tensor | None = None, side: Tensor | None = None) -> tuple[float, float]:
-    """Largest |turning| of the data inside a part's bending zone and where it is.
+def kink_profile(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_length: float,
+                 half_width: float, thresholds: SplitThresholds = SplitThresholds(),
+                 weights: Tensor | None = None, side: Tensor | None = None) -> Tensor:
+    """Kink strength of each datum of a part: its |turning| inside the part's bending zone.
 
     Args:
         points: ``(N, 2)`` the object's ordered contour.
@@ -121,8 +121,8 @@ def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half
             then the smaller of the two sides' turnings.
 
     Returns:
-        ``(turning, y)``: the largest absolute turning (radians) and the model y there
-        (``(0.0, nan)`` when no datum is in the zone).
+        ``(N,)`` strengths (radians); ``-1`` for data outside the zone (all ``-1`` when no
+        datum is in it, or, with ``side``, when one side has none).
     """
     w = thresholds.kink_window * half_width
     turn = contour_turning(points, w).abs()
@@ -131,23 +131,35 @@ def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half
     inside = (model_y >= lo) & (model_y <= hi)
     if weights is not None:
         inside = inside & (weights >= 0.5)
-    if not bool(inside.any()):
-        return 0.0, float("nan")
     t = turn.masked_fill(~inside, -1.0)
     if side is not None:
         # for each datum, the strongest turning on the other side within a half-width of it
         # along the axis; the kink's strength is the smaller of the two
         a, b = inside & side, inside & ~side
         if not (bool(a.any()) and bool(b.any())):
-            return 0.0, float("nan")
+            return torch.full_like(t, -1.0)
         near = (model_y[:, None] - model_y[None, :]).abs() <= half_width
         other = torch.where(side[:, None], b[None, :], a[None, :]) & near
         best = torch.where(other, t[None, :], torch.full_like(t[None, :], -1.0)).amax(-1)
         t = torch.minimum(t, best).masked_fill(~inside, -1.0)
-        i = int(t.argmax())
-        return float(t[i]), float(model_y[i])
+    return t
+
+
+def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_length: float,
+                  half_width: float, thresholds: SplitThresholds = SplitThresholds(),
+                  weights: Tensor | None = None, side: Tensor | None = None) -> tuple[float, float]:
+    """Largest kink strength of :func:`kink_profile` (same arguments) and where it is.
+
+    Returns:
+        ``(turning, y)``: the largest absolute turning (radians) and the model y there
+        (``(0.0, nan)`` when no datum is in the zone).
+    """
+    t = kink_profile(points, model_y, b1=b1, b2=b2, half_length=half_length, half_width=half_width,
+                     thresholds=thresholds, weights=weights, side=side)
     i = int(t.argmax())
-    return float(turn[i]), float(model_y[i])
+    if float(t[i]) < 0.0:
+        return 0.0, float("nan")
+    return float(t[i]), float(model_y[i])
 
 
 def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,

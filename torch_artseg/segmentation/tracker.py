@@ -46,7 +46,7 @@ from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
-from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_strength
+from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_profile
 from .joints import JointEstimate, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
@@ -135,6 +135,7 @@ class Part:
     rms_history: list = field(default_factory=list)
     theta_history: list = field(default_factory=list)
     report: CriteriaReport | None = None
+    kinks: tuple | None = None  # the last frame's kink profile: (strengths (N,), model y (N,))
     pose_filter: GaussianState | None = None  # over [x, y, angle, vx, vy, vangle]
     support: list = field(default_factory=list)  # data weight each frame
     coasting: bool = False
@@ -640,9 +641,11 @@ class ArticulatedTracker:
                     for pid in (j.a, j.b):
                         xj = self._joint_point(j, pid)
                         wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
-            turning, ky = kink_strength(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
-                                        half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi,
-                                        side=side)
+            prof = kink_profile(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
+                                half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
+            k_max = int(prof.argmax())
+            turning, ky = (float(prof[k_max]), float(my[k_max])) if float(prof[k_max]) >= 0.0 else (0.0, math.nan)
+            prev_kinks, part.kinks = part.kinks, (prof, my)
             # criterion 1 looks at the error of fit where the kink is as well: on a long
             # part a kink raises the residuals of a few data, hardly the whole part's rms
             rms = part.rms_history[-1]
@@ -659,15 +662,27 @@ class ArticulatedTracker:
             if (rep.split and o.joint_clearance is not None
                     and self._near_joint(part, rep.kink_y, o.joint_clearance * hw)):
                 continue  # taken for the known joint's corner
-            # a joint's kink persists: the previous frame saw it at the same place (a
-            # single frame's kink on a thin part can be contour noise)
-            persistent = (o.kink_frames <= 1 or (prev is not None and prev.kink and math.isfinite(prev.kink_y)
-                                                 and abs(prev.kink_y - rep.kink_y) <= 1.5 * hw))
+            # a joint's kink persists: the previous frame saw a kink at the same place (a
+            # single frame's kink on a thin part can be contour noise). Every kink of that
+            # frame counts, not only its strongest: a part over two joints sees both turn
+            persistent = o.kink_frames <= 1 or (prev is not None and prev_kinks is not None
+                                                and self._kink_near(prev_kinks, prev, rep.kink_y, 1.5 * hw))
             if rep.split and persistent and (best is None or rep.turning > best[1].turning):
                 best = (i, rep)
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    def _kink_near(self, kinks: tuple, report: CriteriaReport, y: float, dist: float) -> bool:
+        """Whether a frame's kink profile ``kinks`` (of :func:`kink_profile`, with that
+        frame's ``report``) holds a kink (criterion 3) within ``dist`` of model ``y``."""
+        if not math.isfinite(y):
+            return False
+        th = self.options.thresholds
+        strength, my = kinks
+        near = (my - y).abs() <= dist
+        need = max(th.kink_min, th.kink_fraction * abs(report.theta))
+        return bool(near.any()) and float(strength[near].max()) >= need
 
     @staticmethod
     def _near_gap(points: Tensor):
