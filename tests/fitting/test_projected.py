@@ -292,11 +292,14 @@ def test_batched_equals_single(cam30):
         assert abs(int(both.iterations[i]) - int(one.iterations[0])) <= 1
         assert torch.allclose(both.params.pose.translation[i], one.params.pose.translation[0], atol=1e-3)
         assert torch.allclose(both.params.shape.a2[i], one.params.shape.a2[0], atol=1e-3)
-    # the same item twice in a batch: identical to the single fit
+    # the same item twice in a batch: the single fit, up to rounding (a batched sum may
+    # round differently at each batch position, by SIMD alignment, on some CPUs; a tie
+    # between two outline segments then goes either way and the path differs slightly)
     twice = fit_part_projected(torch.cat([d1, d1]), cam30, plane=PLANE, max_iter=15)
     one = fit_part_projected(d1, cam30, plane=PLANE, max_iter=15)
-    assert torch.equal(twice.params.pose.translation, one.params.pose.translation.expand(2, 3))
-    assert torch.equal(twice.iterations, one.iterations.expand(2))
+    assert torch.allclose(twice.params.pose.translation, one.params.pose.translation.expand(2, 3), atol=1e-3)
+    assert torch.allclose(twice.rms, one.rms.expand(2), atol=1e-4)
+    assert (twice.iterations - one.iterations).abs().max() <= 1
 
 
 def test_float32_and_options(cam30):
