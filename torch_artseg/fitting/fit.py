@@ -445,7 +445,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         def closure():
             opt.zero_grad(set_to_none=False)
             # the first evaluation of a stage is at the accepted parameters
-            de, ke, _ = energies(include_local, cache.current if opt.converged is None else None)
+            de, ke, samples = energies(include_local, cache.current if opt.converged is None else None)
+            last["samples"] = samples.detach()
             e = de + ke
             e.sum().backward()
             if fixed:
@@ -456,10 +457,13 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                             q.grad[f] = 0.0
             return e.detach()
 
+        last: dict = {}  # the model samples of the latest closure evaluation
+        samples_now = None  # the model samples at the accepted parameters
         for it in range(o.max_iter):
             if it % o.refresh == 0:
                 with torch.no_grad():
-                    samples_now = model(u_s)
+                    if samples_now is None:
+                        samples_now = model(u_s)
                     if cache.current is None:
                         cache.current = closest_points(points, samples_now, closed=closed, search=o.search).index
                     corr = closest_points(points, samples_now, closed=closed, index=cache.current)
@@ -509,8 +513,14 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         d = d + _damping_floor("local", n_data, hl).reshape(-1, 1, 1, 1) * 1e-2
                         opt.param_groups[1]["damping"] = d
             was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
+            if samples_now is None:
+                with torch.no_grad():
+                    samples_now = model(u_s)
             opt.step(closure)
             cache.accept(opt.accepted)
+            # the accepted items moved to the trial parameters, whose samples the closure made
+            samples_now = torch.where(opt.accepted.reshape(-1, *([1] * (samples_now.dim() - 1))),
+                                      last["samples"], samples_now)
             iterations += was_active.long()
             if log:
                 with torch.no_grad():

@@ -331,19 +331,32 @@ class ArticulatedTracker:
         kb = self.options.bending_stiffness * n_data
         index = {pid: i for i, pid in enumerate(ids)}
 
+        pairs = []
+        for j in est:
+            ia, ib = index[j.a], index[j.b]
+            sel = torch.zeros(len(ids), dtype=n_data.dtype, device=n_data.device)
+            sel[ia] += 1.0
+            sel[ib] += 1.0
+            pairs.append((j, ia, ib, sel, torch.minimum(k[ia], k[ib])))
+
         def energy(model: PartModel) -> Tensor:
             hl = (model.a0 * model.a2).detach()
             theta = model.b0 * (model.b2 - model.b1)
             e = 0.5 * kb * (hl * theta).square()
-            for j in est:
-                ia, ib = index[j.a], index[j.b]
-                Ra, ca = _frame_of(model.params, j.side_a)
-                Rb, cb = _frame_of(model.params, j.side_b)
+            if not pairs:
+                return e
+            params = model.params
+            frames = {}  # the parts' end-zone frames, per side, computed once
+            for j, ia, ib, sel, kj in pairs:
+                for side in (j.side_a, j.side_b):
+                    if side not in frames:
+                        frames[side] = _frame_of(params, side)
+                Ra, ca = frames[j.side_a]
+                Rb, cb = frames[j.side_b]
                 xa = ca[ia] + Ra[ia] @ j.p_a
                 xb = cb[ib] + Rb[ib] @ j.p_b
-                gap = 0.5 * (xa - xb).square().sum() * torch.minimum(k[ia], k[ib])
-                e = e + gap * (torch.nn.functional.one_hot(torch.tensor(ia), len(ids))
-                               + torch.nn.functional.one_hot(torch.tensor(ib), len(ids))).to(e.dtype)
+                gap = 0.5 * (xa - xb).square().sum() * kj
+                e = e + gap * sel
             return e
 
         return energy
