@@ -18,7 +18,8 @@ against the ground truth:
 
 Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
 runs a small subset; ``--heldout`` runs seeds never used while developing the tracker
-(``experiments/out/decomposition_heldout.csv``). Figures like the paper's Fig. 5 are the overlay images
+(``experiments/out/decomposition_heldout.csv``); ``--boxes`` runs arms of rectangular links,
+a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``). Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
 """
 
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torch_artseg.data import elastic_rod, finger_3link, random_chain, robot_arm_2link
+from torch_artseg.data import box_arm, elastic_rod, finger_3link, random_chain, robot_arm_2link
 from torch_artseg.io import open_frames
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames
 
@@ -120,6 +121,15 @@ def heldout_sequences():
         yield f"rod_s{s}", elastic_rod(seed=s)
 
 
+def box_sequences():
+    """Another shape family, never used while developing: robot arms of rectangular,
+    bevelled links with rounded corners (:func:`torch_artseg.data.box_arm`)."""
+    for s in (0, 1, 2, 3):
+        yield f"box2_s{s}", box_arm(2, seed=s)
+    for s in (0, 1, 2):
+        yield f"box3_s{s}", box_arm(3, seed=s)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -127,11 +137,14 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--heldout", action="store_true",
                     help="run the held-out seeds instead (writes experiments/out/decomposition_heldout.csv)")
+    ap.add_argument("--boxes", action="store_true",
+                    help="run the rectangular-link arms instead (writes experiments/out/decomposition_boxes.csv)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
-    for name, seq in (heldout_sequences() if args.heldout else sequences(args.quick)):
+    seqs = box_sequences() if args.boxes else heldout_sequences() if args.heldout else sequences(args.quick)
+    for name, seq in seqs:
         run_dir = root / name
         frames_dir = run_dir / "frames"
         write_synthetic_frames(seq, frames_dir)
@@ -151,7 +164,7 @@ def main(argv=None) -> int:
                    fps=round(res.frames_per_second, 2))
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    stem = "decomposition_heldout" if args.heldout else "decomposition"
+    stem = "decomposition_boxes" if args.boxes else "decomposition_heldout" if args.heldout else "decomposition"
     path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0

@@ -13,6 +13,7 @@ from torch_artseg.data import (
     Lighting,
     Occluder,
     Shadow,
+    box_arm,
     capsule_signed_distance,
     chain_vertices,
     elastic_rod,
@@ -496,3 +497,255 @@ def test_module_does_not_import_cv2_or_torch():
         elif isinstance(node, ast.ImportFrom) and node.module:
             names.add(node.module.split(".")[0])
     assert not names & {"cv2", "torch", "scipy"}
+
+
+# --------------------------------------------------------------------------- #
+# Box links (link_shape="box") and the box_arm preset
+# --------------------------------------------------------------------------- #
+def _rounded_box_ref(p: np.ndarray, a, b, h: float, c: float) -> np.ndarray:
+    """Textbook rounded-rectangle distance: the bar from ``h`` before ``a`` to ``h``
+    past ``b``, half-width ``h``, corner radius ``c`` (untapered links only)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    e = b - a
+    L = np.linalg.norm(e)
+    ux, nx = e / L, np.array([-e[1], e[0]]) / L
+    q = p - 0.5 * (a + b)
+    loc = np.stack([np.abs(q @ ux) - (0.5 * L + h - c), np.abs(q @ nx) - (h - c)], axis=-1)
+    return (np.linalg.norm(np.maximum(loc, 0.0), axis=-1) + np.minimum(loc.max(axis=-1), 0.0) - c)
+
+
+def _flat_render(**kw):
+    """No noise, blur or shading: a pixel's colour tells its coverage alpha."""
+    args = dict(image_size=(W, H), object_rgb=(1.0, 1.0, 1.0), background=(0.0, 0.0, 0.0),
+                lighting=Lighting(ambient=1.0, diffuse=0.0), noise_sigma=0.0, blur_sigma=0.0,
+                link_shape="box")
+    args.update(kw)
+    return render_chain(**args)
+
+
+def test_capsule_default_output_unchanged():
+    q = np.stack([np.linspace(0, 0.9, 3)], axis=1)
+    kw = dict(lengths=[40.0, 30.0], radii=[[9.0, 7.0], [7.0, 5.0]], joint_angles=q,
+              base_xy=(20.3, 30.6), base_angle=0.3, image_size=(96, 72),
+              shadow=Shadow(offset=(3.0, 4.0)), noise_sigma=4 / 255, seed=7)
+    ref = render_chain(**kw)
+    # box-only options are ignored for capsules
+    s = render_chain(**kw, link_shape="capsule", corner=0.9, bevel=0.1, hub=2.0)
+    assert s.frames.tobytes() == ref.frames.tobytes()
+    assert s.labels_full.tobytes() == ref.labels_full.tobytes()
+    assert ref.info["link_shape"] == "capsule" and "corner" not in ref.info
+    box = render_chain(**kw, link_shape="box")
+    assert box.info["link_shape"] == "box" and box.info["corner"] == 0.3
+    assert np.any(box.labels_full != ref.labels_full)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.7])
+def test_box_signed_distance_at_hand_computed_points(angle):
+    # bar from (90, 90) to (170, 110) before rounding (h = 10 past each vertex),
+    # corner radius 0.5 * 10 = 5: rounded-corner centres at (95, 95), (165, 105)...
+    a, b = np.array([100.0, 100.0]), np.array([160.0, 100.0])
+    pts = np.array([[130.0, 100.0], [130.0, 104.0], [130.0, 113.0], [95.0, 100.0],
+                    [85.0, 100.0], [90.0, 90.0], [170.0, 110.0], [92.0, 92.0], [175.0, 100.0]])
+    expect = [-10.0, -6.0, 3.0, -5.0, 5.0, 5 * math.sqrt(2) - 5, 5 * math.sqrt(2) - 5,
+              3 * math.sqrt(2) - 5, 5.0]
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    o = np.array([30.0, -20.0])
+    tr = lambda x: (x - a) @ rot.T + a + o  # noqa: E731  rigid motion of the whole scene
+    d = syn.box_signed_distance(tr(pts), tr(a), tr(b), 10.0, corner=0.5)
+    np.testing.assert_allclose(d, expect, atol=1e-9)
+    # the corner of the unrounded rectangle is outside, the inner point near it inside
+    assert d[5] > 0 > d[7]
+
+
+@pytest.mark.parametrize("ha,hb,corner", [(10.0, 10.0, 0.3), (14.0, 7.0, 0.6), (6.0, 12.0, 1.0)])
+def test_box_signed_distance_exact(ha, hb, corner):
+    rng = np.random.default_rng(1)
+    a, b = np.array([10.0, -5.0]), np.array([70.0, 30.0])
+    p = rng.uniform(-40, 120, size=(600, 2))
+    d = syn.box_signed_distance(p, a, b, ha, hb, corner=corner)
+    # reference: the rounded shape is the inner trapezoid dilated by c, so
+    # d = (signed distance to the inner trapezoid, from dense boundary samples) - c
+    e = b - a
+    L = np.linalg.norm(e)
+    ux, nx = e / L, np.array([-e[1], e[0]]) / L
+    m = (hb - ha) / (L + ha + hb)
+    s, c = math.hypot(1.0, m), corner * min(ha, hb)
+    u0, u1 = -ha + c, L + hb - c
+    wa, wb = ha + c * (m - s), hb - c * (m + s)
+    poly = np.array([[u0, -wa], [u0, wa], [u1, wb], [u1, -wb]])
+    P = a + poly[:, :1] * ux + poly[:, 1:] * nx
+    t = np.linspace(0.0, 1.0, 800, endpoint=False)[:, None]
+    bd = np.concatenate([P[i] + t * (P[(i + 1) % 4] - P[i]) for i in range(4)])
+    dist = np.linalg.norm(p[:, None] - bd[None], axis=-1).min(axis=1)
+    cross = np.stack([(P[(i + 1) % 4] - P[i])[0] * (p - P[i])[:, 1]
+                      - (P[(i + 1) % 4] - P[i])[1] * (p - P[i])[:, 0] for i in range(4)])
+    inside = np.all(cross >= 0, axis=0) | np.all(cross <= 0, axis=0)
+    ref = np.where(inside, -dist, dist) - c
+    np.testing.assert_allclose(d, ref, atol=0.02)  # the sampling step is < 0.15 px
+    if ha == hb:
+        np.testing.assert_allclose(d, _rounded_box_ref(p, a, b, ha, c), atol=1e-9)
+    # the analytic unit normal is the gradient (eikonal), also inside
+    h = 1e-5
+    f = lambda x: syn.box_signed_distance(x, a, b, ha, hb, corner=corner)  # noqa: E731
+    gx_num = (f(p + [h, 0]) - f(p - [h, 0])) / (2 * h)
+    gy_num = (f(p + [0, h]) - f(p - [0, h])) / (2 * h)
+    _, gx, gy = syn._box_sdf_parts(p[:, 0], p[:, 1], a, b, ha, hb, corner)
+    smooth = np.abs(np.hypot(gx_num, gy_num) - 1.0) < 1e-4  # off the medial axis
+    assert smooth.mean() > 0.95
+    np.testing.assert_allclose(np.hypot(gx, gy), 1.0, atol=1e-12)
+    np.testing.assert_allclose(gx[smooth], gx_num[smooth], atol=1e-5)
+    np.testing.assert_allclose(gy[smooth], gy_num[smooth], atol=1e-5)
+
+
+def test_box_with_full_corner_is_a_capsule():
+    rng = np.random.default_rng(2)
+    a, b = np.array([5.0, 5.0]), np.array([50.0, -20.0])
+    p = rng.uniform(-30, 80, size=(500, 2))
+    np.testing.assert_allclose(syn.box_signed_distance(p, a, b, 9.0, corner=1.0),
+                               capsule_signed_distance(p, a, b, 9.0), atol=1e-9)
+
+
+def test_box_hub_coverage_and_labels():
+    # link 1 (h = 12) along +x to the joint (120, 60), link 2 (h = 8) down from it
+    kw = dict(lengths=[60.0, 60.0], radii=[12.0, 8.0], joint_angles=[[math.pi / 2]],
+              base_xy=(60.0, 60.0), corner=0.5)
+    s = _flat_render(**kw, hub=18.2 / 12.0)  # hub radius 18.2 px
+    lab = s.labels_full[0]
+    # (120, 42): 18 px above the joint, 6 px above link 1, 10 px beyond link 2's end:
+    # only the hub covers it, d = -0.2, so the alpha (= pixel value) is 0.7
+    assert lab[42, 120] == 1
+    assert abs(s.frames[0, 42, 120, 0] / 255.0 - 0.7) < 0.01
+    # (130, 74): inside the hub (d = -1), closer to link 2's flank (2 px) than to link
+    # 1's rounded corner (2.94 px): it belongs to link 2
+    assert lab[74, 130] == 2
+    assert lab[40, 120] == 0  # 20 px from the joint: outside the hub
+    plain = _flat_render(**kw, hub=0.0).labels_full[0]
+    assert plain[42, 120] == 0 and plain[74, 130] == 0
+    # the default hub (the wider half-width) lies inside the wider link's end square
+    np.testing.assert_array_equal(_flat_render(**kw).labels_full[0], plain)
+    # a single bar: unrounded corner at (132, 48), corner arc of radius 6 about (126, 54)
+    s1 = _flat_render(lengths=[60.0], radii=[12.0], joint_angles=np.zeros((1, 0)),
+                      base_xy=(60.0, 60.0), corner=0.5)
+    assert s1.labels_full[0, 49, 131] == 0  # d = |(5, 5)| - 6 = 1.07: cut off by the rounding
+    assert s1.labels_full[0, 54, 126] == 1
+    d = math.hypot(4.0, 4.0) - 6.0  # pixel (130, 50): 0.34 px inside the corner arc
+    assert s1.labels_full[0, 50, 130] == 1
+    assert abs(s1.frames[0, 50, 130, 0] / 255.0 - (0.5 - d)) < 0.01
+
+
+def test_box_chain_labels_are_nearest_link_and_joints_are_vertices():
+    T = 3
+    q = np.stack([np.linspace(0.3, 1.2, T), np.linspace(-0.2, -1.0, T)], axis=1)
+    L, h, hub = [70.0, 60.0, 55.0], [12.0, 10.0, 8.0], 1.3
+    s = render_chain(lengths=L, radii=h, joint_angles=q, base_xy=(50.3, 70.6), base_angle=0.2,
+                     image_size=(W, H), background=FLAT, noise_sigma=0.0, seed=0,
+                     link_shape="box", corner=0.4, hub=hub)
+    v = chain_vertices(L, q, (50.3, 70.6), 0.2)
+    np.testing.assert_allclose(s.link_axes, v, atol=1e-12)
+    np.testing.assert_allclose(s.joints, v[:, 1:-1], atol=1e-12)
+    np.testing.assert_allclose(s.radii, np.stack([h, h], axis=1))
+    grid = _pixel_grid()
+    for t in range(T):
+        d = np.stack([_rounded_box_ref(grid, v[t, k], v[t, k + 1], h[k], 0.4 * h[k])
+                      for k in range(3)])
+        hubs = [np.linalg.norm(grid - v[t, j + 1], axis=-1) - hub * max(h[j], h[j + 1])
+                for j in range(2)]
+        union = np.minimum(d.min(0), np.minimum(*hubs))
+        ref = np.where(union < 0, d.argmin(0) + 1, 0)
+        srt = np.sort(d, axis=0)
+        ambiguous = (np.abs(srt[1] - srt[0]) < 1e-9) | (np.abs(union) < 1e-9)
+        assert not np.any((ref != s.labels_full[t]) & ~ambiguous)
+        assert (np.minimum(*hubs) < d.min(0) - 1).sum() > 20  # the hubs do stick out
+        assert set(np.unique(s.labels_full[t])) == {0, 1, 2, 3}
+
+
+def test_box_shading_flat_face_bevelled_edge():
+    albedo = np.array([0.9, 0.6, 0.3])
+    light = Lighting(direction=(0.0, -0.6, 0.8), ambient=0.2, diffuse=0.8)
+    s = render_chain(lengths=[150.0], radii=[15.0], joint_angles=np.zeros((1, 0)),
+                     base_xy=(80.0, 120.0), image_size=(W, H), object_rgb=albedo,
+                     background=FLAT, lighting=light, noise_sigma=0.0, blur_sigma=0.0,
+                     link_shape="box", bevel=0.4)
+    col = s.frames[0, 104:137, 155, 0].astype(np.float64) / 255.0  # y = 104..136 at mid-link
+    v = np.arange(104, 137) - 120.0
+    flat = np.abs(v) <= 15 - 6 - 0.5  # the face: more than bevel * h = 6 px from the edge
+    np.testing.assert_allclose(col[flat], albedo[0] * (0.2 + 0.8 * 0.8), atol=0.6 / 255)
+    # the bevel facing the light (top, -y) is brighter than the face, the other darker
+    assert col[v == -13][0] > col[v == 0][0] + 0.02
+    assert col[v == 13][0] < col[v == 0][0] - 0.1
+
+
+def test_box_arm_preset():
+    s = box_arm(frames=12, seed=0, image_size=(240, 180))
+    assert s.name == "box_arm_2link" and s.n_links == 2 and s.info["link_shape"] == "box"
+    assert 0.1 <= s.info["corner"] <= 0.6 and s.info["hub"] == 1.0
+    lab = s.labels_full
+    m = 8
+    assert lab[:, :m].max() == 0 and lab[:, -m:].max() == 0
+    assert lab[:, :, :m].max() == 0 and lab[:, :, -m:].max() == 0
+    assert set(np.unique(lab)) == {0, 1, 2}
+    nstraight = s.info["straight_frames"]
+    assert np.all(s.joint_angles[:nstraight] == 0) and np.abs(s.joint_angles[-1]).min() > 0
+    np.testing.assert_array_equal(s.joints, s.link_axes[:, 1:-1])
+    occ = box_arm(3, frames=16, seed=1, occluder=True, image_size=(240, 180))
+    assert occ.n_links == 3 and len(occ.info["occluders"]) == 1
+    assert (occ.occluder & (occ.labels_full > 0)).sum() > 0
+    assert np.all(occ.labels[occ.occluder] == 0)
+
+
+def test_box_arm_deterministic_and_varied():
+    a = box_arm(frames=3, seed=4, image_size=(240, 180))
+    b = box_arm(frames=3, seed=4, image_size=(240, 180))
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_array_equal(a.link_axes, b.link_axes)
+    shapes, metallic = set(), set()
+    for seed in range(6):
+        s = box_arm(3, frames=2, seed=seed)
+        assert np.all((s.lengths >= 60) & (s.lengths <= 100))
+        assert np.all((s.radii >= 7) & (s.radii <= 15))
+        assert np.all(s.radii[:, 0] == s.radii[:, 1])
+        assert np.all(np.diff(s.radii[:, 0]) <= 0)  # later links no wider
+        lum = s.frames[0].astype(float) @ np.array([0.299, 0.587, 0.114])
+        assert abs(lum[s.labels_full[0] > 0].mean() - lum[s.labels_full[0] == 0].mean()) > 25
+        shapes.add((tuple(np.round(s.lengths, 3)), round(s.info["corner"], 6)))
+        metallic.add(s.info["metallic"])
+    assert len(shapes) == 6 and metallic == {True, False}
+
+
+def test_box_bad_arguments_raise_clear_errors():
+    ok = dict(lengths=[60.0, 60.0], radii=[10.0, 8.0], joint_angles=np.zeros((1, 1)),
+              base_xy=(50.0, 50.0), image_size=(64, 48))
+    with pytest.raises(ValueError, match="link_shape"):
+        render_chain(**ok, link_shape="sphere")
+    with pytest.raises(TypeError, match="link_shape"):
+        render_chain(**ok, link_shape=1)
+    for bad in (0.0, -0.2, 1.5, math.nan):
+        with pytest.raises(ValueError, match="corner"):
+            render_chain(**ok, link_shape="box", corner=bad)
+    with pytest.raises(TypeError, match="corner"):
+        render_chain(**ok, link_shape="box", corner="round")
+    with pytest.raises(ValueError, match="bevel"):
+        render_chain(**ok, link_shape="box", bevel=0.0)
+    with pytest.raises(ValueError, match="hub"):
+        render_chain(**ok, link_shape="box", hub=-1.0)
+    with pytest.raises(ValueError, match="radii"):
+        render_chain(**{**ok, "radii": [10.0, 0.0]}, link_shape="box")
+    # a taper that is too steep for a capsule is fine for a box
+    render_chain(**{**ok, "radii": [[30.0, 5.0], [8.0, 8.0]], "lengths": [20.0, 60.0]},
+                 link_shape="box")
+    with pytest.raises(ValueError, match="half_width_a"):
+        syn.box_signed_distance(np.zeros((3, 2)), (0.0, 0.0), (5.0, 0.0), -2.0)
+    with pytest.raises(ValueError, match="corner"):
+        syn.box_signed_distance(np.zeros((3, 2)), (0.0, 0.0), (5.0, 0.0), 2.0, corner=2.0)
+    with pytest.raises(ValueError, match="distinct"):
+        syn.box_signed_distance(np.zeros((3, 2)), (1.0, 1.0), (1.0, 1.0), 2.0)
+    with pytest.raises(ValueError, match="n_links"):
+        box_arm(0)
+    with pytest.raises(TypeError, match="n_links"):
+        box_arm(2.0)
+    with pytest.raises(ValueError, match="frames"):
+        box_arm(frames=1)
+    with pytest.raises(TypeError, match="seed"):
+        box_arm(seed="abc")
+    with pytest.raises(ValueError, match="could not fit"):
+        box_arm(frames=4, image_size=(64, 48))

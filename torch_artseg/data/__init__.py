@@ -6,6 +6,7 @@ from .synthetic import (
     Occluder,
     Shadow,
     SyntheticSequence,
+    box_arm,
     capsule_signed_distance,
     chain_vertices,
     elastic_rod,
@@ -30,4 +31,5 @@ __all__ = [
     "finger_3link",
     "elastic_rod",
     "random_chain",
+    "box_arm",
 ]

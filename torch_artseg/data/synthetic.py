@@ -7,12 +7,14 @@ with NumPy only, together with the ground truth an evaluation needs:
 
 * :func:`render_chain` -- a planar chain of ``K`` capsule links (each possibly
   tapered: the radius varies linearly from the link's start to its end) joined
-  end to end by hinges whose axes point at the camera.
+  end to end by hinges whose axes point at the camera; or, with
+  ``link_shape="box"``, of flat rounded-corner bars overlapping at the joints,
+  with a hub disc at each joint (robot arms).
 * :func:`render_elastic_rod` -- a single tube bending smoothly with constant
   curvature (a circular arc, no kink): the negative control.
 * Presets that draw shapes, widths, colours, lighting, shadows and motion from a
   ``seed``: :func:`robot_arm_2link`, :func:`finger_3link`, :func:`elastic_rod`,
-  :func:`random_chain`. Each starts straight for 5-15 frames, then bends, and
+  :func:`random_chain`, :func:`box_arm` (box links). Each starts straight for 5-15 frames, then bends, and
   keeps the whole object inside the image with a margin.
 
 Conventions
@@ -29,15 +31,16 @@ Conventions
 * Colours are floats in ``[0, 1]``; rendered frames are ``uint8`` RGB.
 * Part ids: 0 is background, ``1..K`` the links counted from the base.
   A pixel belongs to the object when its centre lies inside the union of the
-  link capsules; its id is the link whose capsule signed distance is smallest
-  (so the overlap at a joint is shared out by distance to each link's surface).
+  link capsules (or boxes and hubs); its id is the link whose capsule (box) signed
+  distance is smallest (so the overlap at a joint is shared out by distance to
+  each link's surface).
 * Randomness only comes from the ``seed`` argument (``None``, an ``int`` or a
   :class:`numpy.random.Generator`); no global RNG is touched.
 
 The renderer: a shaded background (colour, linear gradient, vignette, smooth
 texture), an optional soft drop shadow of the object (and occluders) on the
 background, Lambert + Blinn-Phong shading of the links as cylinders with
-spherical caps, a ~1 px anti-aliased edge from the signed distance, optional
+spherical caps (box links: bevelled slabs), a ~1 px anti-aliased edge from the signed distance, optional
 occluders drawn in front, a slight Gaussian blur, a per-frame gain jitter and
 Gaussian sensor noise, then rounding to ``uint8``.
 """
@@ -58,12 +61,14 @@ __all__ = [
     "Occluder",
     "chain_vertices",
     "capsule_signed_distance",
+    "box_signed_distance",
     "render_chain",
     "render_elastic_rod",
     "robot_arm_2link",
     "finger_3link",
     "elastic_rod",
     "random_chain",
+    "box_arm",
 ]
 
 _EPS = 1e-12
@@ -455,6 +460,114 @@ def capsule_signed_distance(points: object, a: object, b: object, radius_a: floa
     return d
 
 
+def _box_outline(a: np.ndarray, b: np.ndarray, ha: float, hb: float) -> np.ndarray:
+    """The 4 corners ``(4, 2)`` of a box link before rounding (see :func:`box_signed_distance`)."""
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    L = math.hypot(ex, ey)
+    ux, uy = ex / L, ey / L
+    uv = np.array([[-ha, -ha], [-ha, ha], [L + hb, hb], [L + hb, -hb]])
+    return np.stack([a[0] + uv[:, 0] * ux - uv[:, 1] * uy, a[1] + uv[:, 0] * uy + uv[:, 1] * ux], axis=1)
+
+
+def _box_sdf_parts(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   ha: float, hb: float, corner: float):
+    """Signed distance to a rounded (tapered) box link and its unit gradient.
+
+    In the link frame (``u`` along ``a -> b``, ``w = |v|`` across) the unrounded
+    shape is the isosceles trapezoid with ends ``u = -ha`` (half-width ``ha``) and
+    ``u = L + hb`` (half-width ``hb``). Rounding its corners with radius
+    ``c = corner * min(ha, hb)`` gives the set of points within ``c`` of the
+    trapezoid shrunk by ``c`` (the "inner" trapezoid: ends moved in by ``c``, flanks
+    by ``c`` along their normal), so the exact signed distance is the inner
+    trapezoid's minus ``c``. The inner half-widths stay >= 0 for ``corner <= 1``
+    (0 at ``corner = 1`` with equal widths: a capsule).
+    """
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    L = math.hypot(ex, ey)
+    ux, uy = ex / L, ey / L
+    qx, qy = px - a[0], py - a[1]
+    u = qx * ux + qy * uy
+    v = -qx * uy + qy * ux
+    w = np.abs(v)
+    m = (hb - ha) / (L + ha + hb)  # flank slope dw/du, |m| < 1
+    s = math.sqrt(1.0 + m * m)
+    c = corner * min(ha, hb)
+    u0, u1 = -ha + c, L + hb - c
+    wa = max(ha + c * (m - s), 0.0)
+    wb = max(hb - c * (m + s), 0.0)
+    # inside the inner trapezoid: the largest signed distance to its edge lines
+    la = u0 - u
+    lb = u - u1
+    lf = (w - wa - m * (u - u0)) / s
+    d_in = np.maximum(np.maximum(la, lb), lf)
+    inside = d_in <= 0
+    # outside: the nearest of its three edges in the half w >= 0
+    ca = np.clip(w, 0.0, wa)
+    da = np.hypot(u - u0, w - ca)
+    cb = np.clip(w, 0.0, wb)
+    db = np.hypot(u - u1, w - cb)
+    du, dw = u1 - u0, wb - wa
+    tf = np.clip(((u - u0) * du + (w - wa) * dw) / max(du * du + dw * dw, _EPS), 0.0, 1.0)
+    cfu, cfw = u0 + tf * du, wa + tf * dw
+    dfl = np.hypot(u - cfu, w - cfw)
+    use_a = (da <= db) & (da <= dfl)
+    use_b = ~use_a & (db <= dfl)
+    d_out = np.where(use_a, da, np.where(use_b, db, dfl))
+    near_u = np.where(use_a, u0, np.where(use_b, u1, cfu))
+    near_w = np.where(use_a, ca, np.where(use_b, cb, cfw))
+    safe = np.maximum(d_out, _EPS)
+    gu_out, gw_out = (u - near_u) / safe, (w - near_w) / safe
+    edge_a = (la >= lb) & (la >= lf)
+    edge_b = ~edge_a & (lb >= lf)
+    gu_in = np.where(edge_a, -1.0, np.where(edge_b, 1.0, -m / s))
+    gw_in = np.where(edge_a | edge_b, 0.0, 1.0 / s)
+    d = np.where(inside, d_in, d_out) - c
+    gu = np.where(inside, gu_in, gu_out)
+    gv = np.where(inside, gw_in, gw_out) * np.where(v >= 0, 1.0, -1.0)
+    gx = gu * ux - gv * uy
+    gy = gu * uy + gv * ux
+    return d, gx, gy
+
+
+def box_signed_distance(points: object, a: object, b: object, half_width_a: float,
+                        half_width_b: float | None = None, *, corner: float = 0.3) -> np.ndarray:
+    """Exact signed distance to a rounded box link (``render_chain(link_shape="box")``).
+
+    Before rounding, the link is the isosceles trapezoid symmetric about the axis
+    ``a -> b`` whose two ends are perpendicular to the axis, ``half_width_a`` before
+    ``a`` (half-width ``half_width_a``) and ``half_width_b`` past ``b`` (half-width
+    ``half_width_b``): with equal half-widths ``h``, the rectangle from ``h`` before
+    ``a`` to ``h`` past ``b``, ``2 h`` wide. Its corners are then rounded with radius
+    ``corner * min(half_width_a, half_width_b)``.
+
+    Args:
+        points: ``(..., 2)`` query points ``(x, y)``.
+        a: ``(2,)`` start of the axis.
+        b: ``(2,)`` end of the axis, different from ``a``.
+        half_width_a: half-width at the ``a`` end, > 0.
+        half_width_b: half-width at the ``b`` end, > 0; default ``half_width_a``.
+        corner: corner radius as a fraction of the smaller half-width, in ``(0, 1]``
+            (1 with equal half-widths gives a capsule). Default 0.3.
+
+    Returns:
+        ``(...)`` float64 distance, negative inside, in the units of ``points``.
+    """
+    p = _as_array(points, "points")
+    if p.ndim < 1 or p.shape[-1] != 2:
+        raise ValueError(f"points: expected shape (..., 2), got {p.shape}")
+    a_ = _as_array(a, "a")
+    b_ = _as_array(b, "b")
+    if a_.shape != (2,) or b_.shape != (2,):
+        raise ValueError(f"a, b: expected shape (2,) each, got {a_.shape} and {b_.shape}")
+    if float(np.hypot(*(b_ - a_))) <= 0:
+        raise ValueError("a, b: expected distinct end points, got a == b")
+    ha = _check_scalar(half_width_a, "half_width_a", lo=0.0, lo_open=True)
+    hb = ha if half_width_b is None else _check_scalar(half_width_b, "half_width_b", lo=0.0, lo_open=True)
+    c = _check_scalar(corner, "corner", lo=0.0, lo_open=True, hi=1.0)
+    d, _, _ = _box_sdf_parts(p[..., 0], p[..., 1], a_, b_, ha, hb, c)
+    return d
+
+
 def _polyline_dense(verts: np.ndarray, lengths: np.ndarray, step: float = 1.0) -> np.ndarray:
     """Sample chains ``(T, K+1, 2)`` about every ``step`` px, keeping the vertices.
 
@@ -784,12 +897,35 @@ def render_chain(
     occluder: Occluder | Sequence[Occluder] | None = None,
     seed: int | np.random.Generator | None = None,
     name: str = "chain",
+    link_shape: str = "capsule",
+    corner: float = 0.3,
+    bevel: float = 0.4,
+    hub: float = 1.0,
 ) -> SyntheticSequence:
-    """Render a planar articulated chain of ``K`` (tapered) capsule links.
+    """Render a planar articulated chain of ``K`` (tapered) capsule or box links.
 
-    Link ``k`` is the convex hull of a disc of radius ``radii[k, 0]`` at vertex ``k``
-    and a disc of radius ``radii[k, 1]`` at vertex ``k + 1`` (see
-    :func:`chain_vertices` for the vertices). The camera looks along the hinge axes.
+    With ``link_shape="capsule"`` (the default), link ``k`` is the convex hull of a
+    disc of radius ``radii[k, 0]`` at vertex ``k`` and a disc of radius
+    ``radii[k, 1]`` at vertex ``k + 1`` (see :func:`chain_vertices` for the
+    vertices), shaded as a cylinder with spherical caps.
+
+    With ``link_shape="box"``, link ``k`` is a flat bar with rounded corners, as on a
+    robot arm (see :func:`box_signed_distance`): with equal half-widths
+    ``h = radii[k, 0] = radii[k, 1]`` the ``2 h`` wide rectangle from vertex ``k`` to
+    vertex ``k + 1``, extended by ``h`` past each vertex (so consecutive links
+    overlap around their joint); a taper makes it the isosceles trapezoid whose ends
+    lie ``radii[k, 0]`` before vertex ``k`` (half-width ``radii[k, 0]``) and
+    ``radii[k, 1]`` past vertex ``k + 1`` (half-width ``radii[k, 1]``). The corners
+    are rounded with radius ``corner * min(radii[k])``. Every internal joint also
+    gets a disc "hub" of radius ``hub * max(radii[k, 1], radii[k + 1, 0])``; a hub
+    pixel belongs, like every pixel, to the link whose box signed distance is
+    smallest. (With ``hub <= 1`` the hub lies inside the wider link's end square for
+    untapered links, so it changes nothing there; ``hub > 1`` draws a visible round
+    joint housing.) The links are shaded as bevelled slabs: flat facing the camera,
+    the normal tilting outwards over the outer ``bevel * min(radii[k])`` px (hubs:
+    ``bevel`` times their radius) up to horizontal on the silhouette.
+
+    The camera looks along the hinge axes.
 
     Args:
         lengths: ``(K,)`` link lengths in px, > 0, ``K >= 1``.
@@ -813,13 +949,22 @@ def render_chain(
         occluder: an :class:`Occluder`, a sequence of them, or None.
         seed: seed or Generator for the noise, gain jitter and background texture.
         name: stored in the result.
+        link_shape: ``"capsule"`` (default) or ``"box"``.
+        corner: box corner radius as a fraction of the link's smaller half-width, in
+            ``(0, 1]``. Default 0.3. Ignored for capsules.
+        bevel: width of the shaded box edge as a fraction of the link's smaller
+            half-width, in ``(0, 1]``. Default 0.4. Ignored for capsules.
+        hub: joint hub radius as a multiple of the larger adjacent half-width, in
+            ``[0, 3]`` (0: no hub). Default 1. Ignored for capsules.
 
     Returns:
-        A :class:`SyntheticSequence` with ``T`` frames.
+        A :class:`SyntheticSequence` with ``T`` frames; ``info['link_shape']`` holds
+        ``link_shape`` (and, for boxes, ``corner``, ``bevel``, ``hub``).
 
     Raises:
         ValueError: wrong shapes, non-finite values, non-positive lengths or radii,
-            taper too steep for its link, bad image size.
+            taper too steep for its link (capsules), bad image size, unknown
+            ``link_shape``, ``corner``/``bevel``/``hub`` out of range.
         TypeError: wrong argument types.
     """
     L = _as_array(lengths, "lengths")
@@ -835,8 +980,16 @@ def render_chain(
         raise ValueError(f"radii: expected shape ({K},) or ({K}, 2) for K={K} links, got {r.shape}")
     if r.min() <= 0:
         raise ValueError(f"radii: expected values > 0, got minimum {r.min():.6g}")
-    for k in range(K):
-        _check_capsule_radii(L[k], r[k, 0], r[k, 1], f"radii[{k}]")
+    if not isinstance(link_shape, str):
+        raise TypeError(f"link_shape: expected a str ('capsule' or 'box'), got {type(link_shape).__name__}")
+    if link_shape not in ("capsule", "box"):
+        raise ValueError(f"link_shape: expected 'capsule' or 'box', got {link_shape!r}")
+    corner = _check_scalar(corner, "corner", lo=0.0, lo_open=True, hi=1.0)
+    bevel = _check_scalar(bevel, "bevel", lo=0.0, lo_open=True, hi=1.0)
+    hub = _check_scalar(hub, "hub", lo=0.0, hi=3.0)
+    if link_shape == "capsule":
+        for k in range(K):
+            _check_capsule_radii(L[k], r[k, 0], r[k, 1], f"radii[{k}]")
     verts = chain_vertices(L, joint_angles, base_xy, base_angle)
     q = np.asarray(joint_angles, dtype=np.float64).copy()
     T = verts.shape[0]
@@ -871,8 +1024,55 @@ def render_chain(
             rho[box][better] = np.clip(1.0 + dk[better] / rl[better], 0.0, 1.0)
         return d, idx, gx, gy, rho
 
+    hub_r = hub * np.maximum(r[:-1, 1], r[1:, 0])  # (K-1,) hub radii at the internal joints
+
+    def box_geometry(t, px, py):
+        H_, W_ = px.shape
+        d, idx, gx, gy, rho = _empty_geometry(H_, W_)
+        d_link = np.full((H_, W_), np.inf)  # box signed distance of the nearest link (labels)
+        for k in range(K):
+            a, b = verts[t, k], verts[t, k + 1]
+            pts = [_box_outline(a, b, r[k, 0], r[k, 1])]
+            # cover this link's hubs too, so that every hub pixel gets a nearest link
+            if k > 0 and hub_r[k - 1] > 0:
+                pts.append(a[None] + hub_r[k - 1] * np.array([[-1.0, -1.0], [1.0, 1.0]]))
+            if k < K - 1 and hub_r[k] > 0:
+                pts.append(b[None] + hub_r[k] * np.array([[-1.0, -1.0], [1.0, 1.0]]))
+            pts = np.concatenate(pts)
+            lo, hi = pts.min(axis=0) - 2.0, pts.max(axis=0) + 2.0
+            box = _box(lo[0], lo[1], hi[0], hi[1], W_, H_)
+            if box is None:
+                continue
+            dk, gxk, gyk = _box_sdf_parts(px[box], py[box], a, b, r[k, 0], r[k, 1], corner)
+            nearer = dk < d_link[box]
+            d_link[box][nearer] = dk[nearer]
+            idx[box][nearer] = k
+            outer = dk < d[box]  # the surface seen: the one with the smallest distance
+            d[box][outer] = dk[outer]
+            gx[box][outer] = gxk[outer]
+            gy[box][outer] = gyk[outer]
+            rho[box][outer] = np.clip(1.0 + dk[outer] / (bevel * r[k].min()), 0.0, 1.0)
+        for j in range(K - 1):
+            R = hub_r[j]
+            if R <= 0:
+                continue
+            c = verts[t, j + 1]
+            box = _box(c[0] - R - 2.0, c[1] - R - 2.0, c[0] + R + 2.0, c[1] + R + 2.0, W_, H_)
+            if box is None:
+                continue
+            vx, vy = px[box] - c[0], py[box] - c[1]
+            dist = np.hypot(vx, vy)
+            dj = dist - R
+            outer = dj < d[box]
+            safe = np.maximum(dist, _EPS)
+            d[box][outer] = dj[outer]
+            gx[box][outer] = (vx / safe)[outer]
+            gy[box][outer] = (vy / safe)[outer]
+            rho[box][outer] = np.clip(1.0 + dj[outer] / (bevel * R), 0.0, 1.0)
+        return d, idx, gx, gy, rho
+
     frames, labels, labels_full, occ_mask = _render(
-        T, W, H, geometry, alb, background=background, lighting=lighting, shadow=shadow,
+        T, W, H, geometry if link_shape == "capsule" else box_geometry, alb, background=background, lighting=lighting, shadow=shadow,
         noise_sigma=noise_sigma, blur_sigma=blur_sigma, gain_jitter=gain_jitter,
         occluders=occs, rng=rng)
     centre = _polyline_dense(verts, L)
@@ -880,7 +1080,9 @@ def render_chain(
                 noise_sigma=noise_sigma, blur_sigma=blur_sigma, gain_jitter=gain_jitter,
                 occluders=tuple(occs),
                 base_xy=verts[:, 0].copy(),
-                base_angle=_per_frame(base_angle, "base_angle", T, ()))
+                base_angle=_per_frame(base_angle, "base_angle", T, ()), link_shape=link_shape)
+    if link_shape == "box":
+        info.update(corner=corner, bevel=bevel, hub=hub)
     return SyntheticSequence(
         frames=frames, labels=labels, labels_full=labels_full, occluder=occ_mask,
         joints=verts[:, 1:-1].copy(), joint_angles=q, link_axes=verts, lengths=L.copy(),
@@ -1153,8 +1355,11 @@ def _check_preset_args(frames: object, noise_sigma: object, image_size: object):
 def _chain_preset(rng: np.random.Generator, *, frames: int, image_size: tuple[int, int],
                   sample_shape: Callable[[], tuple[np.ndarray, np.ndarray]], same_sign: bool,
                   scene: dict, occluder: bool, noise_sigma: float, name: str,
-                  object_rgb_per_link: np.ndarray | None = None) -> SyntheticSequence:
+                  object_rgb_per_link: np.ndarray | None = None, link_shape: str = "capsule",
+                  corner: float = 0.3) -> SyntheticSequence:
     W, H = image_size
+    # a box link reaches sqrt(2) times its half-width from its end vertices (capsule: 1x)
+    reach = math.sqrt(2.0) if link_shape == "box" else 1.0
     for _ in range(400):
         lengths, radii = sample_shape()
         K = lengths.shape[0]
@@ -1163,7 +1368,9 @@ def _chain_preset(rng: np.random.Generator, *, frames: int, image_size: tuple[in
         theta0 = rng.uniform(0, 2 * math.pi)
         local = chain_vertices(lengths, q, shift, theta0 + rot)
         vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
-        if not _segments_clear(local, radii):
+        if reach != 1.0:
+            vr = reach * vr
+        if not _segments_clear(local, radii if reach == 1.0 else reach * radii):
             continue
         off = _place(local, vr, W, H, rng)
         if off is None:
@@ -1180,7 +1387,8 @@ def _chain_preset(rng: np.random.Generator, *, frames: int, image_size: tuple[in
             object_rgb=scene["object_rgb"] if object_rgb_per_link is None else object_rgb_per_link,
             background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
             noise_sigma=noise_sigma, blur_sigma=scene["blur_sigma"],
-            gain_jitter=scene["gain_jitter"], occluder=occ, seed=rng, name=name)
+            gain_jitter=scene["gain_jitter"], occluder=occ, seed=rng, name=name,
+            link_shape=link_shape, corner=corner)
         seq.info.update(straight_frames=straight, bend_onsets=tuple(onsets),
                         object_brighter=scene["object_brighter"])
         return seq
@@ -1306,6 +1514,64 @@ def random_chain(n_links: int, *, frames: int = 60, seed: int | np.random.Genera
     return _chain_preset(rng, frames=frames, image_size=image_size, sample_shape=shape,
                          same_sign=rng.uniform() < 0.5, scene=scene, occluder=occluder,
                          noise_sigma=noise_sigma, name=f"random_chain_{n_links}link")
+
+
+def box_arm(n_links: int = 2, *, frames: int = 60, seed: int | np.random.Generator | None = 0,
+            occluder: bool = False, image_size: tuple[int, int] = (320, 240),
+            noise_sigma: float = 4.0 / 255.0) -> SyntheticSequence:
+    """A robot arm of ``n_links`` flat rectangular links with rounded corners.
+
+    The links are boxes (``render_chain(link_shape="box")``): each one extends past
+    its joints by its half-width, so consecutive links overlap around the joint,
+    with a hub disc at every joint. Lengths 60-100 px, half-widths 7-15 px (each
+    link at most as wide as the previous one, untapered), corner radius 0.1-0.6 of
+    the half-width. Brushed-metal greys (higher specular) or painted colours, half
+    the time with slightly different colours per link. Starts straight for 5-15
+    frames, then every joint bends by 40-80 degrees (random signs, staggered
+    onsets); the base drifts slightly; the motion fits inside the image with a
+    margin and non-adjacent links never touch. With ``occluder=True`` a differently
+    coloured ellipse or rectangle crosses in front of it for 10-25 frames.
+
+    Args:
+        n_links: number of links ``K >= 1``. Default 2.
+        frames, seed, occluder, image_size, noise_sigma: as in :func:`robot_arm_2link`.
+
+    Returns:
+        A :class:`SyntheticSequence` with ``K = n_links``; ``info`` also holds
+        ``link_shape='box'``, ``corner`` and ``metallic``.
+    """
+    if isinstance(n_links, bool) or not isinstance(n_links, (int, np.integer)):
+        raise TypeError(f"n_links: expected an int, got {type(n_links).__name__}")
+    if n_links < 1:
+        raise ValueError(f"n_links: expected >= 1, got {n_links}")
+    n_links = int(n_links)
+    frames, image_size = _check_preset_args(frames, noise_sigma, image_size)
+    rng = _make_rng(seed)
+    metallic = bool(rng.uniform() < 0.5)
+    if metallic:
+        scene = _random_scene(rng, object_sat=rng.uniform(0.0, 0.08), specular=(0.3, 0.7))
+    else:
+        scene = _random_scene(rng, object_sat=rng.uniform(0.45, 0.9), specular=(0.05, 0.35))
+    corner = float(rng.uniform(0.1, 0.6))
+
+    def shape():
+        lengths = rng.uniform(60.0, 100.0, size=n_links)
+        h = np.empty(n_links)
+        h[0] = rng.uniform(10.0, 15.0)
+        for k in range(1, n_links):
+            h[k] = rng.uniform(max(7.0, 0.7 * h[k - 1]), h[k - 1])
+        return lengths, np.stack([h, h], axis=1)
+
+    per_link = None
+    if n_links > 1 and rng.uniform() < 0.5:
+        tint = np.clip(scene["object_rgb"] * rng.uniform(0.8, 1.2, size=3), 0, 1)
+        per_link = np.stack([scene["object_rgb"] if k % 2 == 0 else tint for k in range(n_links)])
+    seq = _chain_preset(rng, frames=frames, image_size=image_size, sample_shape=shape,
+                        same_sign=False, scene=scene, occluder=occluder, noise_sigma=noise_sigma,
+                        name=f"box_arm_{n_links}link", object_rgb_per_link=per_link,
+                        link_shape="box", corner=corner)
+    seq.info.update(metallic=metallic)
+    return seq
 
 
 def elastic_rod(*, frames: int = 60, seed: int | np.random.Generator | None = 0,
