@@ -205,3 +205,16 @@ def test_a_coasting_part_stays_joined_to_its_seen_neighbour():
     torch.testing.assert_close(tr._joint_point(j, 1), tr._joint_point(j, 2))
     torch.testing.assert_close(tr.parts[1].params.pose.rotation, before)  # rotation kept
     torch.testing.assert_close(tr.parts[0].params.pose.translation, torch.zeros(1, 2, dtype=d))  # seen part untouched
+
+
+def test_settling_frames_weigh_less_in_a_joint():
+    """The first frames of a part after its split are poorer joint evidence: their noise is
+    joint_settle_scale times larger (variance factor its square), then back to 1."""
+    from torch_artseg.segmentation.tracker import TrackerOptions
+
+    tr = ArticulatedTracker()
+    s = tr._settle_scale([0, 4, 5, 9])
+    assert s.tolist() == [9.0, 9.0, 1.0, 1.0]
+    off = ArticulatedTracker(options=TrackerOptions(joint_settle_scale=1.0))
+    assert off._settle_scale([0, 1, 2]).tolist() == [1.0, 1.0, 1.0]
+    assert ArticulatedTracker(options=TrackerOptions(joint_settle_frames=0))._settle_scale([0]).tolist() == [1.0]

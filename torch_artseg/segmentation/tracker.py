@@ -79,7 +79,10 @@ class TrackerOptions:
     of a part whose both ends are joints (a middle link: only the joints locate it there);
     joint_axis_prior: standard deviation (half-widths) of the prior that holds a joint near
     both parts' centrelines (None: no prior; it matters only where the motion leaves the
-    joint poorly determined, e.g. little relative rotation).
+    joint poorly determined, e.g. little relative rotation). joint_settle_frames /
+    joint_settle_scale: in the younger part's first joint_settle_frames frames (default 5)
+    its pose is still settling after its split; the joint's noise there is
+    joint_settle_scale times larger (default 3; 1: no difference).
     gate_prob: chi-square gate of the data around each part's predicted contour (None:
     no gating); data outside every part's gate exert no force (an occluder's edges).
     pose_noise / motion_noise: the pose filter's measurement noise and process noise
@@ -110,6 +113,8 @@ class TrackerOptions:
     joint_axis_prior: float | None = 0.15
     restart_joint_history: bool = True
     joint_resplit_noise: float = 0.5
+    joint_settle_frames: int = 5
+    joint_settle_scale: float = 3.0
     pin_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
@@ -173,6 +178,7 @@ class Joint:
     state: GaussianState | None = None
     frames: list = field(default_factory=list)  # (R_a, c_a, R_b, c_b) per frame since creation
     seen: list = field(default_factory=list)  # per frame: neither part was coasting
+    ages: list = field(default_factory=list)  # per frame: the younger part's age (frames)
     residual: float = float("nan")
     reestimate: bool = False  # solve again from the frames since a part split
     before_split: Tensor | None = None  # [p_a; p_b] when it was last set
@@ -792,6 +798,7 @@ class ArticulatedTracker:
                     # again from the frames to come
                     j.frames.clear()
                     j.seen.clear()
+                    j.ages.clear()
                     j.reestimate = j.established
                 reattach_joint_end(j, side, child.id, xw, p, cp, _frame_of)
                 if not keep:
@@ -886,6 +893,16 @@ class ArticulatedTracker:
                 prec[2 * n, 2 * n] = 1.0 / (o.joint_axis_prior * hw) ** 2
         return noise, prec, min(hws)
 
+    def _settle_scale(self, ages: list) -> Tensor:
+        """``(T,)`` variance factors of a joint's frames: a part's pose in its first
+        ``joint_settle_frames`` frames after a split is still settling (its shape and its
+        share of the data adapt), poorer evidence for the joint: ``joint_settle_scale``
+        squared there, 1 after."""
+        o = self.options
+        young = torch.tensor([a < o.joint_settle_frames for a in ages], dtype=torch.bool)
+        one = torch.ones(len(ages), dtype=torch.float64)
+        return torch.where(young, one * o.joint_settle_scale ** 2, one)
+
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
         """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold
         enough relative rotation (or with ``prior``, the joint's estimate before its part
@@ -902,6 +919,7 @@ class ArticulatedTracker:
         if spread < o.joint_min_rotation and prior is None:
             return None
         noise, prec, _ = self._joint_noise(j, R0, R1)
+        noise = noise * self._settle_scale(j.ages).to(noise.dtype).reshape(-1, 1, 1)
         mean = None
         if prior is not None:
             old = torch.linalg.inv(prior.P)
@@ -929,6 +947,7 @@ class ArticulatedTracker:
             Rb, cb = _frame_of(pb.params, j.side_b)
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
             j.seen.append(not (pa.coasting or pb.coasting or occluded))
+            j.ages.append(min(pa.age, pb.age))
             hw = float(torch.minimum(pa.params.shape.a0 * pa.params.shape.a1,
                                      pb.params.shape.a0 * pb.params.shape.a1)[0])
             if not j.established or j.reestimate:
@@ -960,6 +979,7 @@ class ArticulatedTracker:
             H = torch.cat([Ra[0], -Rb[0]], -1)
             z = cb[0] - ca[0]
             Rm, _, hw = self._joint_noise(j, Ra[0], Rb[0])
+            Rm = Rm * float(self._settle_scale(j.ages[-1:])[0])
             Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
             pred = GaussianState(j.state.x, j.state.P + Q)
             res = ekf_update(pred, z, None, Rm, H=H)
