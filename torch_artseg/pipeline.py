@@ -159,6 +159,19 @@ def _as_source(frames: Any):
     return frames
 
 
+def _next_frame(it: Any, t: int, n_frames: int) -> Any:
+    """The next ``(index, frame)`` item's frame of a source iterator, as frame ``t`` of
+    ``n_frames``; a source that ends early or cannot read it gives an :class:`InputError`
+    naming the frame."""
+    try:
+        _, frame = next(it)
+    except StopIteration:
+        raise InputError(f"frame {t}: the input ended after {t} frames but reported {n_frames}") from None
+    except InputError as exc:
+        raise InputError(f"frame {t}: {exc}") from None
+    return frame
+
+
 def _frame_label(index: int, names: Sequence[str] | None) -> str:
     if names is not None and index < len(names) and not str(names[index]).startswith("#"):
         return f"{index} ({names[index]})"
@@ -419,13 +432,7 @@ def run_sequence(
         """Read frame ``t`` and separate the object (step 1): ``(frame, mask, score,
         background)``; runs on the reader thread, frame after frame in order."""
         label = _frame_label(t, names)
-        try:
-            _, frame = next(it)
-        except StopIteration:
-            raise InputError(f"frame {t}: the input ended after {t} frames but reported {n_frames}") from None
-        except InputError as exc:
-            raise InputError(f"frame {t}: {exc}") from None
-        frame = np.asarray(frame)
+        frame = np.asarray(_next_frame(it, t, n_frames))
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
             raise InputError(f"frame {label}: expected a uint8 RGB image (H, W, 3), got {frame.dtype} {frame.shape}")
         if frame.shape[:2] != (h, w):

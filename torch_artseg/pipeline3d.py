@@ -40,7 +40,7 @@ import torch
 
 from .io import InputError, ResultsWriter, draw_overlay, part_color
 from .models.part import PartModel
-from .pipeline import _frame_label, _record_failure, summary_dict
+from .pipeline import _frame_label, _next_frame, _record_failure, summary_dict
 from .segmentation.tracker3d import ArticulatedTracker3D, FrameState3D, Tracker3DOptions
 
 __all__ = [
@@ -292,12 +292,7 @@ def run_point_cloud_sequence(
     try:
         for t in range(n_frames):
             label = _frame_label(t, names)
-            try:
-                _, cloud = next(it)
-            except StopIteration:
-                raise InputError(f"frame {t}: the input ended after {t} frames but reported {n_frames}") from None
-            except InputError as exc:
-                raise InputError(f"frame {t}: {exc}") from None
+            cloud = _next_frame(it, t, n_frames)
             pts = _check_frame(cloud, label)
             n_points = int(pts.shape[0])
             try:

@@ -424,6 +424,21 @@ def _check_capsule_radii(L: float, ra: float, rb: float, name: str) -> None:
             f"other), got radii ({ra:.6g}, {rb:.6g}) for length {L:.6g}")
 
 
+def _check_axis_args(points: object, a: object, b: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Query points ``(..., 2)`` and a link's axis ``a, b (2,)`` as arrays, and its length."""
+    p = _as_array(points, "points")
+    if p.ndim < 1 or p.shape[-1] != 2:
+        raise ValueError(f"points: expected shape (..., 2), got {p.shape}")
+    a_ = _as_array(a, "a")
+    b_ = _as_array(b, "b")
+    if a_.shape != (2,) or b_.shape != (2,):
+        raise ValueError(f"a, b: expected shape (2,) each, got {a_.shape} and {b_.shape}")
+    L = float(np.hypot(*(b_ - a_)))
+    if L <= 0:
+        raise ValueError("a, b: expected distinct end points, got a == b")
+    return p, a_, b_, L
+
+
 def capsule_signed_distance(points: object, a: object, b: object, radius_a: float,
                             radius_b: float | None = None) -> np.ndarray:
     """Exact signed distance to a (tapered) capsule.
@@ -443,16 +458,7 @@ def capsule_signed_distance(points: object, a: object, b: object, radius_a: floa
     Returns:
         ``(...)`` float64 distance, negative inside, in the units of ``points``.
     """
-    p = _as_array(points, "points")
-    if p.ndim < 1 or p.shape[-1] != 2:
-        raise ValueError(f"points: expected shape (..., 2), got {p.shape}")
-    a_ = _as_array(a, "a")
-    b_ = _as_array(b, "b")
-    if a_.shape != (2,) or b_.shape != (2,):
-        raise ValueError(f"a, b: expected shape (2,) each, got {a_.shape} and {b_.shape}")
-    L = float(np.hypot(*(b_ - a_)))
-    if L <= 0:
-        raise ValueError("a, b: expected distinct end points, got a == b")
+    p, a_, b_, L = _check_axis_args(points, a, b)
     ra = _check_scalar(radius_a, "radius_a")
     rb = ra if radius_b is None else _check_scalar(radius_b, "radius_b")
     _check_capsule_radii(L, ra, rb, "capsule")
@@ -552,15 +558,7 @@ def box_signed_distance(points: object, a: object, b: object, half_width_a: floa
     Returns:
         ``(...)`` float64 distance, negative inside, in the units of ``points``.
     """
-    p = _as_array(points, "points")
-    if p.ndim < 1 or p.shape[-1] != 2:
-        raise ValueError(f"points: expected shape (..., 2), got {p.shape}")
-    a_ = _as_array(a, "a")
-    b_ = _as_array(b, "b")
-    if a_.shape != (2,) or b_.shape != (2,):
-        raise ValueError(f"a, b: expected shape (2,) each, got {a_.shape} and {b_.shape}")
-    if float(np.hypot(*(b_ - a_))) <= 0:
-        raise ValueError("a, b: expected distinct end points, got a == b")
+    p, a_, b_, _ = _check_axis_args(points, a, b)
     ha = _check_scalar(half_width_a, "half_width_a", lo=0.0, lo_open=True)
     hb = ha if half_width_b is None else _check_scalar(half_width_b, "half_width_b", lo=0.0, lo_open=True)
     c = _check_scalar(corner, "corner", lo=0.0, lo_open=True, hi=1.0)

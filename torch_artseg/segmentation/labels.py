@@ -62,12 +62,7 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
         return _label_windows(m, segments, float(margin), fill, out)
     if fill:
         h, w = m.shape
-        lo = np.full(2, np.inf)
-        hi = np.full(2, -np.inf)
-        for s in segments:
-            v = s.vertices()
-            lo = np.minimum(lo, v.min(0) - s.half_width - 1)
-            hi = np.maximum(hi, v.max(0) + s.half_width + 1)
+        lo, hi = _capsule_bounds(segments, np.full(2, np.inf), np.full(2, -np.inf))
         x0, y0 = np.clip(np.floor(lo), 0, [w - 1, h - 1]).astype(int)
         x1, y1 = np.clip(np.ceil(hi), 0, [w - 1, h - 1]).astype(int)
         box = np.zeros_like(m)
@@ -96,6 +91,15 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     return out
 
 
+def _capsule_bounds(segments: Sequence[AxisSegment], lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` (x, y) grown to hold every capsule, with a pixel of room."""
+    for s in segments:
+        v = s.vertices()
+        lo = np.minimum(lo, v.min(0) - s.half_width - 1)
+        hi = np.maximum(hi, v.max(0) + s.half_width + 1)
+    return lo, hi
+
+
 def _segment_dist2(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Squared distance of the points ``(px, py)`` (broadcasting arrays) to the segment ``a b``."""
     abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
@@ -117,10 +121,7 @@ def _label_windows(m: np.ndarray, segments: Sequence[AxisSegment], margin: float
     lo = np.array([xs.min(), ys.min()], float) if len(ys) else np.full(2, np.inf)
     hi = np.array([xs.max(), ys.max()], float) if len(ys) else np.full(2, -np.inf)
     if fill:
-        for s in segments:
-            v = s.vertices()
-            lo = np.minimum(lo, v.min(0) - s.half_width - 1)
-            hi = np.maximum(hi, v.max(0) + s.half_width + 1)
+        lo, hi = _capsule_bounds(segments, lo, hi)
     x0, y0 = np.clip(np.floor(lo), 0, [w - 1, h - 1]).astype(int)
     x1, y1 = np.clip(np.ceil(hi), 0, [w - 1, h - 1]).astype(int)
     gx = np.arange(x0, x1 + 1, dtype=np.float64)[None, :]
