@@ -380,6 +380,16 @@ def chain_vertices(lengths: object, joint_angles: object, base_xy: object,
     return np.concatenate([base[:, None, :], base[:, None, :] + np.cumsum(steps, axis=1)], axis=1)
 
 
+def _link_frame(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """A link's frame: its length ``L``, unit axis ``(ux, uy)`` from ``a`` to ``b`` and the
+    points' coordinates ``u`` along it (from ``a``) and ``v`` across it."""
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    L = math.hypot(ex, ey)
+    ux, uy = ex / L, ey / L
+    qx, qy = px - a[0], py - a[1]
+    return L, ux, uy, qx * ux + qy * uy, -qx * uy + qy * ux
+
+
 def _capsule_sdf_parts(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray,
                        ra: float, rb: float):
     """Signed distance to a tapered capsule, its unit gradient and the local radius.
@@ -389,12 +399,7 @@ def _capsule_sdf_parts(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndar
     lines have unit normal ``(s, c)`` with ``s = (ra - rb) / L``; the tangent points
     split each side into the cap of ``a``, the straight flank and the cap of ``b``.
     """
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    L = math.hypot(ex, ey)
-    ux, uy = ex / L, ey / L
-    qx, qy = px - a[0], py - a[1]
-    u = qx * ux + qy * uy
-    v = -qx * uy + qy * ux
+    L, ux, uy, u, v = _link_frame(px, py, a, b)
     w = np.abs(v)
     s = (ra - rb) / L
     c = math.sqrt(max(1.0 - s * s, 0.0))
@@ -488,12 +493,7 @@ def _box_sdf_parts(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray,
     trapezoid's minus ``c``. The inner half-widths stay >= 0 for ``corner <= 1``
     (0 at ``corner = 1`` with equal widths: a capsule).
     """
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    L = math.hypot(ex, ey)
-    ux, uy = ex / L, ey / L
-    qx, qy = px - a[0], py - a[1]
-    u = qx * ux + qy * uy
-    v = -qx * uy + qy * ux
+    L, ux, uy, u, v = _link_frame(px, py, a, b)
     w = np.abs(v)
     m = (hb - ha) / (L + ha + hb)  # flank slope dw/du, |m| < 1
     s = math.sqrt(1.0 + m * m)
