@@ -19,7 +19,8 @@ against the ground truth:
 Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
 runs a small subset; ``--heldout`` runs seeds never used while developing the tracker
 (``experiments/out/decomposition_heldout.csv``); ``--boxes`` runs arms of rectangular links,
-a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``). Figures like the paper's Fig. 5 are the overlay images
+a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``);
+``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels). Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
 """
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -35,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torch_artseg.data import box_arm, elastic_rod, finger_3link, random_chain, robot_arm_2link
+from torch_artseg.data import box_arm, elastic_rod, finger_3link, random_chain, render_chain, robot_arm_2link
 from torch_artseg.io import open_frames
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames
 
@@ -130,6 +132,25 @@ def box_sequences():
         yield f"box3_s{s}", box_arm(3, seed=s)
 
 
+def scaled(seq, k: float):
+    """The same chain sequence rendered ``k`` times larger (image, links, shadow, blur; the
+    motion and the scene as they were): the method's thresholds are relative to the parts'
+    size, so its results should not change but for the pixel unit."""
+    inf = seq.info
+    sh = inf["shadow"]
+    if sh is not None:
+        sh = dataclasses.replace(sh, offset=(sh.offset[0] * k, sh.offset[1] * k), blur_sigma=sh.blur_sigma * k)
+    H, W = seq.frames.shape[1:3]
+    return render_chain(lengths=seq.lengths * k, radii=seq.radii * k, joint_angles=seq.joint_angles,
+                        base_xy=np.asarray(inf["base_xy"]) * k, base_angle=inf["base_angle"],
+                        image_size=(int(round(W * k)), int(round(H * k))), object_rgb=inf["object_rgb"],
+                        background=inf["background"], lighting=inf["lighting"], shadow=sh,
+                        noise_sigma=inf["noise_sigma"], blur_sigma=inf["blur_sigma"] * k,
+                        gain_jitter=inf["gain_jitter"], occluder=inf["occluders"] or None, seed=1,
+                        name=seq.name, link_shape=inf.get("link_shape", "capsule"),
+                        **{key: inf[key] for key in ("corner", "bevel", "hub") if key in inf})
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -139,12 +160,20 @@ def main(argv=None) -> int:
                     help="run the held-out seeds instead (writes experiments/out/decomposition_heldout.csv)")
     ap.add_argument("--boxes", action="store_true",
                     help="run the rectangular-link arms instead (writes experiments/out/decomposition_boxes.csv)")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="render the chains this many times larger (rods are left out; the CSV stem gets _xK)")
     args = ap.parse_args(argv)
+    if not args.scale > 0:
+        ap.error("--scale: expected a factor > 0")
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
     seqs = box_sequences() if args.boxes else heldout_sequences() if args.heldout else sequences(args.quick)
     for name, seq in seqs:
+        if args.scale != 1.0:
+            if name.startswith("rod"):
+                continue
+            seq = scaled(seq, args.scale)
         run_dir = root / name
         frames_dir = run_dir / "frames"
         write_synthetic_frames(seq, frames_dir)
@@ -165,6 +194,8 @@ def main(argv=None) -> int:
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     stem = "decomposition_boxes" if args.boxes else "decomposition_heldout" if args.heldout else "decomposition"
+    if args.scale != 1.0:
+        stem += f"_x{args.scale:g}"
     path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
