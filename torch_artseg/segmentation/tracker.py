@@ -79,7 +79,11 @@ class TrackerOptions:
     of a part whose both ends are joints (a middle link: only the joints locate it there);
     joint_axis_prior: standard deviation (half-widths) of the prior that holds a joint near
     both parts' centrelines (None: no prior; it matters only where the motion leaves the
-    joint poorly determined, e.g. little relative rotation). joint_settle_frames /
+    joint poorly determined, e.g. little relative rotation). restart_joint_history: when
+    a part splits, its established joints are solved again from the frames after the split,
+    held loosely (joint_resplit_noise half-widths) to their estimate; a joint not yet
+    established keeps its earlier frames, as settling frames (default True; False: keep
+    every joint's history). joint_settle_frames /
     joint_settle_scale: in the younger part's first joint_settle_frames frames (default 5)
     its pose is still settling after its split; the joint's noise there is
     joint_settle_scale times larger (default 3; 1: no difference).
@@ -792,6 +796,11 @@ class ArticulatedTracker:
                 y_in_parent = float((R[0].T @ (xw - c[0]))[1])
                 child, cp = (pa, children[0]) if y_in_parent < kink_y else (pb, children[1])
                 keep = not o.restart_joint_history
+                if not keep and not j.established:
+                    # not yet established: no estimate to start again from. The parent's
+                    # frames still tell the relative rotation; they count as settling frames
+                    keep = True
+                    j.ages[:] = [0] * len(j.ages)
                 if not keep:
                     # the parent's zone frame need not have moved rigidly with the child
                     # (its bending zone may hold the next joint): the joint is solved
