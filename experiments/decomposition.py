@@ -20,7 +20,8 @@ Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
 runs a small subset; ``--heldout`` runs seeds never used while developing the tracker
 (``experiments/out/decomposition_heldout.csv``); ``--boxes`` runs arms of rectangular links,
 a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``);
-``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels). Figures like the paper's Fig. 5 are the overlay images
+``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels);
+``--noise S`` renders with sensor noise of S grey levels (default 4). Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
 """
 
@@ -97,39 +98,39 @@ def split_delays(seq, summary: dict) -> list[int]:
     return [int(s - b) for s, b in zip(splits, sorted(int(b) for b in bends))]
 
 
-def sequences(quick: bool):
+def sequences(quick: bool, noise: float = 4.0 / 255.0):
     seeds = [0, 1] if quick else [0, 1, 2, 3]
     for s in seeds:
-        yield f"arm_s{s}", robot_arm_2link(seed=s)
-        yield f"finger_s{s}", finger_3link(seed=s)
+        yield f"arm_s{s}", robot_arm_2link(seed=s, noise_sigma=noise)
+        yield f"finger_s{s}", finger_3link(seed=s, noise_sigma=noise)
     for s in ([10] if quick else [10, 11, 12]):
-        yield f"chain2_s{s}", random_chain(2, seed=s)
-        yield f"chain3_s{s}", random_chain(3, seed=s)
+        yield f"chain2_s{s}", random_chain(2, seed=s, noise_sigma=noise)
+        yield f"chain3_s{s}", random_chain(3, seed=s, noise_sigma=noise)
     for s in ([0] if quick else [0, 1]):
-        yield f"rod_s{s}", elastic_rod(seed=s)
+        yield f"rod_s{s}", elastic_rod(seed=s, noise_sigma=noise)
 
 
-def heldout_sequences():
+def heldout_sequences(noise: float = 4.0 / 255.0):
     """Seeds never looked at while the tracker was developed (a generalisation check)."""
     for s in (4, 5):
-        yield f"arm_s{s}", robot_arm_2link(seed=s)
+        yield f"arm_s{s}", robot_arm_2link(seed=s, noise_sigma=noise)
     for s in (4, 5, 6):
-        yield f"finger_s{s}", finger_3link(seed=s)
+        yield f"finger_s{s}", finger_3link(seed=s, noise_sigma=noise)
     for s in (13, 14):
-        yield f"chain2_s{s}", random_chain(2, seed=s)
+        yield f"chain2_s{s}", random_chain(2, seed=s, noise_sigma=noise)
     for s in (13, 14, 15):
-        yield f"chain3_s{s}", random_chain(3, seed=s)
+        yield f"chain3_s{s}", random_chain(3, seed=s, noise_sigma=noise)
     for s in (2, 3, 4, 5):
-        yield f"rod_s{s}", elastic_rod(seed=s)
+        yield f"rod_s{s}", elastic_rod(seed=s, noise_sigma=noise)
 
 
-def box_sequences():
+def box_sequences(noise: float = 4.0 / 255.0):
     """Another shape family, never used while developing: robot arms of rectangular,
     bevelled links with rounded corners (:func:`torch_artseg.data.box_arm`)."""
     for s in (0, 1, 2, 3):
-        yield f"box2_s{s}", box_arm(2, seed=s)
+        yield f"box2_s{s}", box_arm(2, seed=s, noise_sigma=noise)
     for s in (0, 1, 2):
-        yield f"box3_s{s}", box_arm(3, seed=s)
+        yield f"box3_s{s}", box_arm(3, seed=s, noise_sigma=noise)
 
 
 def scaled(seq, k: float):
@@ -162,13 +163,19 @@ def main(argv=None) -> int:
                     help="run the rectangular-link arms instead (writes experiments/out/decomposition_boxes.csv)")
     ap.add_argument("--scale", type=float, default=1.0,
                     help="render the chains this many times larger (rods are left out; the CSV stem gets _xK)")
+    ap.add_argument("--noise", type=float, default=4.0,
+                    help="sensor noise std in grey levels of 255 (default 4; the CSV stem gets _nS otherwise)")
     args = ap.parse_args(argv)
+    if not args.noise >= 0:
+        ap.error("--noise: expected a std >= 0")
     if not args.scale > 0:
         ap.error("--scale: expected a factor > 0")
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
-    seqs = box_sequences() if args.boxes else heldout_sequences() if args.heldout else sequences(args.quick)
+    noise = args.noise / 255.0
+    seqs = (box_sequences(noise) if args.boxes else heldout_sequences(noise) if args.heldout
+            else sequences(args.quick, noise))
     for name, seq in seqs:
         if args.scale != 1.0:
             if name.startswith("rod"):
@@ -196,6 +203,8 @@ def main(argv=None) -> int:
     stem = "decomposition_boxes" if args.boxes else "decomposition_heldout" if args.heldout else "decomposition"
     if args.scale != 1.0:
         stem += f"_x{args.scale:g}"
+    if args.noise != 4.0:
+        stem += f"_n{args.noise:g}"
     path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
