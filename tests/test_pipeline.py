@@ -423,3 +423,32 @@ def test_background_writer_keeps_order_and_reports_errors():
     bw.submit(boom, 0)
     bw.drain(quiet=True)  # on an error path: logged, not raised
     bw.close()
+
+
+def test_prefetch_loads_in_order_ahead_and_raises_at_its_frame():
+    """The reader thread loads frame after frame, at most ``depth`` ahead of the consumer;
+    an error of frame t is raised when frame t is asked for, after the earlier ones."""
+    import threading
+
+    from torch_artseg.io import InputError
+    from torch_artseg.pipeline import _Prefetch
+
+    calls, lock = [], threading.Lock()
+
+    def load(t):
+        with lock:
+            calls.append(t)
+        if t == 3:
+            raise InputError("frame 3: unreadable")
+        return t * 10
+
+    pre = _Prefetch(load, 6, depth=2)
+    try:
+        assert [pre.get(t) for t in range(3)] == [0, 10, 20]
+        with pytest.raises(InputError, match="frame 3"):
+            pre.get(3)
+        assert pre.get(4) == 40
+    finally:
+        pre.close()
+    assert calls == sorted(calls) and calls[:5] == [0, 1, 2, 3, 4]
+    assert len(calls) <= 6
