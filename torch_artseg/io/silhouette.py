@@ -316,12 +316,7 @@ class Segmenter:
         fb = cv2.transform(cv2.multiply(img, bg), wts)
         bb = cv2.transform(cv2.multiply(bg, bg), wts) + np.float32(1e-12)
         ff = cv2.transform(cv2.multiply(img, img), wts)
-        alpha = fb / bb
-        cd2 = ff - fb * alpha  # |f - alpha b|^2 in noise units
-        # Chromaticity kept: within noise (4 sigma) or within 4 % of the shaded colour.
-        chroma_ok = (cd2 <= 16.0) | (cd2 <= np.float32(0.04**2) * (alpha * alpha) * bb)
-        shadow = (alpha >= self.shadow_ratio) & (alpha <= 1.0) & chroma_ok
-        return z, shadow
+        return z, _shadow_test(fb, bb, ff, self.shadow_ratio)
 
     def _threshold(self, z: np.ndarray) -> float:
         """``contrast_fraction`` of the way from background to the typical object contrast
@@ -470,9 +465,7 @@ class Segmenter:
         # from the object the global contrast is used.
         score = z * np.float32(1.0 / max(level_glob, self.min_noise_threshold))
         sig = max(3.0, 0.05 * np.sqrt(float(n_core)))
-        bx, by, bw, bh = cv2.boundingRect(coarse)
-        m = int(np.ceil(3 * sig)) + 3
-        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        x0, y0, x1, y1 = _box_around(coarse, int(np.ceil(3 * sig)) + 3)
         zc = z[y0:y1, x0:x1]
         core_f = core[y0:y1, x0:x1].astype(np.float32)
         num = cv2.GaussianBlur(cv2.multiply(zc, core_f), (0, 0), sig)
@@ -530,10 +523,7 @@ class Segmenter:
         Rings of one pixel are added at a time (at most 8), and their score is lifted over 0.5.
         """
         # work in the object's bounding box (with room to grow and background around it)
-        h, w = mask.shape
-        bx, by, bw, bh = cv2.boundingRect(mask)
-        m = 16
-        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        x0, y0, x1, y1 = _box_around(mask, 16)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return mask
         box = (slice(y0, y1), slice(x0, x1))
@@ -588,10 +578,7 @@ class Segmenter:
 
     def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray) -> np.ndarray:
         """Add the object's shaded rim (see ``shaded_rim``), in the object's bounding box."""
-        h, w = mask.shape
-        bx, by, bw, bh = cv2.boundingRect(mask)
-        m = 8
-        x0, y0, x1, y1 = max(bx - m, 0), max(by - m, 0), min(bx + bw + m, w), min(by + bh + m, h)
+        x0, y0, x1, y1 = _box_around(mask, 8)
         box = (slice(y0, y1), slice(x0, x1))
         grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(img[box]),
                                  np.ascontiguousarray(bg[box]), self._noise,
@@ -608,17 +595,30 @@ class Segmenter:
         return self.segment(frame, name=name).mask
 
 
-def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float) -> np.ndarray:
-    """Shadow test of :meth:`Segmenter._distance` for colours ``f, b (N, 3)``: ``f`` is
-    ``b`` darkened by a ratio in ``[ratio, 1]`` with its chromaticity kept. ``(N,)`` bool."""
-    wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
-    fb = (f * b * wts).sum(-1)
-    bb = (b * b * wts).sum(-1) + np.float32(1e-12)
-    ff = (f * f * wts).sum(-1)
+def _shadow_test(fb: np.ndarray, bb: np.ndarray, ff: np.ndarray, ratio: float) -> np.ndarray:
+    """Whether a colour ``f`` is the background ``b`` darkened by a ratio in ``[ratio, 1]``
+    with its chromaticity kept, from the noise-weighted products ``f.b``, ``b.b`` (plus a
+    tiny epsilon) and ``f.f`` (any matching shapes)."""
     alpha = fb / bb
-    cd2 = ff - fb * alpha
+    cd2 = ff - fb * alpha  # |f - alpha b|^2 in noise units
+    # Chromaticity kept: within noise (4 sigma) or within 4 % of the shaded colour.
     chroma_ok = (cd2 <= 16.0) | (cd2 <= np.float32(0.04**2) * (alpha * alpha) * bb)
     return (alpha >= ratio) & (alpha <= 1.0) & chroma_ok
+
+
+def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float) -> np.ndarray:
+    """The shadow test for colours ``f, b (N, 3)`` (noise ``sigma (3,)``): ``(N,)`` bool."""
+    wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+    return _shadow_test((f * b * wts).sum(-1), (b * b * wts).sum(-1) + np.float32(1e-12),
+                        (f * f * wts).sum(-1), ratio)
+
+
+def _box_around(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the bounding box of ``mask``'s nonzero pixels grown by
+    ``margin`` px, clipped to the image (end-exclusive)."""
+    h, w = mask.shape
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    return max(bx - margin, 0), max(by - margin, 0), min(bx + bw + margin, w), min(by + bh + margin, h)
 
 
 def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
