@@ -513,9 +513,6 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         d = d + _damping_floor("local", n_data, hl).reshape(-1, 1, 1, 1) * 1e-2
                         opt.param_groups[1]["damping"] = d
             was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
-            if samples_now is None:
-                with torch.no_grad():
-                    samples_now = model(u_s)
             opt.step(closure)
             cache.accept(opt.accepted)
             # the accepted items moved to the trial parameters, whose samples the closure made
