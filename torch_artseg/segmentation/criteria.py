@@ -27,7 +27,8 @@ from torch import Tensor
 
 from .._checks import check_floating, check_shape
 
-__all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_profile", "kink_strength", "evaluate_split"]
+__all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_profile", "kink_strength", "strongest_kink",
+           "kink_threshold", "evaluate_split"]
 
 
 @dataclass(frozen=True)
@@ -156,10 +157,21 @@ def kink_strength(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half
     """
     t = kink_profile(points, model_y, b1=b1, b2=b2, half_length=half_length, half_width=half_width,
                      thresholds=thresholds, weights=weights, side=side)
-    i = int(t.argmax())
-    if float(t[i]) < 0.0:
+    return strongest_kink(t, model_y)
+
+
+def strongest_kink(profile: Tensor, model_y: Tensor) -> tuple[float, float]:
+    """``(turning, y)``: the largest strength of a :func:`kink_profile` ``(N,)`` and the
+    model y ``(N,)`` there; ``(0.0, nan)`` when the profile holds no datum of the zone."""
+    i = int(profile.argmax())
+    if float(profile[i]) < 0.0:
         return 0.0, float("nan")
-    return float(t[i]), float(model_y[i])
+    return float(profile[i]), float(model_y[i])
+
+
+def kink_threshold(theta: float, thresholds: SplitThresholds = SplitThresholds()) -> float:
+    """The turning (radians) that criterion 3 needs for a part bent by ``theta``."""
+    return max(thresholds.kink_min, thresholds.kink_fraction * abs(theta))
 
 
 def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,
@@ -181,6 +193,6 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
     hist = list(theta_history)[-(th.rate_window + 1):]
     rate = (abs(hist[-1] - hist[0]) / (len(hist) - 1)) if len(hist) >= 2 else 0.0
     bend = abs(theta) >= th.bend_angle and rate >= th.bend_rate
-    kink = turning >= max(th.kink_min, th.kink_fraction * abs(theta))
+    kink = turning >= kink_threshold(theta, th)
     return CriteriaReport(bool(err), bool(bend), bool(kink), bool(err and bend and kink), float(rms),
                           float(baseline), theta, float(rate), float(turning), float(kink_y))

@@ -46,7 +46,7 @@ from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
-from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_profile
+from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_profile, kink_threshold, strongest_kink
 from .joints import JointEstimate, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
@@ -666,8 +666,7 @@ class ArticulatedTracker:
                         wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
             prof = kink_profile(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
-            k_max = int(prof.argmax())
-            turning, ky = (float(prof[k_max]), float(my[k_max])) if float(prof[k_max]) >= 0.0 else (0.0, math.nan)
+            turning, ky = strongest_kink(prof, my)
             prev_kinks, part.kinks = part.kinks, (prof, my)
             # criterion 1 looks at the error of fit where the kink is as well: on a long
             # part a kink raises the residuals of a few data, hardly the whole part's rms
@@ -701,11 +700,9 @@ class ArticulatedTracker:
         frame's ``report``) holds a kink (criterion 3) within ``dist`` of model ``y``."""
         if not math.isfinite(y):
             return False
-        th = self.options.thresholds
         strength, my = kinks
         near = (my - y).abs() <= dist
-        need = max(th.kink_min, th.kink_fraction * abs(report.theta))
-        return bool(near.any()) and float(strength[near].max()) >= need
+        return bool(near.any()) and float(strength[near].max()) >= kink_threshold(report.theta, self.options.thresholds)
 
     @staticmethod
     def _near_gap(points: Tensor):
@@ -903,14 +900,16 @@ class ArticulatedTracker:
         return noise, prec, min(hws)
 
     def _settle_scale(self, ages: list) -> Tensor:
-        """``(T,)`` variance factors of a joint's frames: a part's pose in its first
-        ``joint_settle_frames`` frames after a split is still settling (its shape and its
-        share of the data adapt), poorer evidence for the joint: ``joint_settle_scale``
-        squared there, 1 after."""
+        """``(T,)`` variance factors of a joint's frames, the younger part's ``ages`` at
+        each: a part's pose in its first ``joint_settle_frames`` frames after a split is
+        still settling (its shape and its share of the data adapt), poorer evidence for the
+        joint: ``joint_settle_scale`` squared there, 1 after."""
+        return torch.tensor([self._settle_factor(a) for a in ages], dtype=torch.float64)
+
+    def _settle_factor(self, age: int) -> float:
+        """The variance factor of one frame of :meth:`_settle_scale`."""
         o = self.options
-        young = torch.tensor([a < o.joint_settle_frames for a in ages], dtype=torch.bool)
-        one = torch.ones(len(ages), dtype=torch.float64)
-        return torch.where(young, one * o.joint_settle_scale ** 2, one)
+        return o.joint_settle_scale ** 2 if age < o.joint_settle_frames else 1.0
 
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
         """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold
@@ -988,7 +987,7 @@ class ArticulatedTracker:
             H = torch.cat([Ra[0], -Rb[0]], -1)
             z = cb[0] - ca[0]
             Rm, _, hw = self._joint_noise(j, Ra[0], Rb[0])
-            Rm = Rm * float(self._settle_scale(j.ages[-1:])[0])
+            Rm = Rm * self._settle_factor(j.ages[-1])
             Q = torch.eye(4, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
             pred = GaussianState(j.state.x, j.state.P + Q)
             res = ekf_update(pred, z, None, Rm, H=H)
