@@ -380,12 +380,17 @@ def chain_vertices(lengths: object, joint_angles: object, base_xy: object,
     return np.concatenate([base[:, None, :], base[:, None, :] + np.cumsum(steps, axis=1)], axis=1)
 
 
+def _axis(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """A link's length ``L`` and unit axis ``(ux, uy)`` from ``a`` to ``b``."""
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    L = math.hypot(ex, ey)
+    return L, ex / L, ey / L
+
+
 def _link_frame(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray):
     """A link's frame: its length ``L``, unit axis ``(ux, uy)`` from ``a`` to ``b`` and the
     points' coordinates ``u`` along it (from ``a``) and ``v`` across it."""
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    L = math.hypot(ex, ey)
-    ux, uy = ex / L, ey / L
+    L, ux, uy = _axis(a, b)
     qx, qy = px - a[0], py - a[1]
     return L, ux, uy, qx * ux + qy * uy, -qx * uy + qy * ux
 
@@ -473,9 +478,7 @@ def capsule_signed_distance(points: object, a: object, b: object, radius_a: floa
 
 def _box_outline(a: np.ndarray, b: np.ndarray, ha: float, hb: float) -> np.ndarray:
     """The 4 corners ``(4, 2)`` of a box link before rounding (see :func:`box_signed_distance`)."""
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    L = math.hypot(ex, ey)
-    ux, uy = ex / L, ey / L
+    L, ux, uy = _axis(a, b)
     uv = np.array([[-ha, -ha], [-ha, ha], [L + hb, hb], [L + hb, -hb]])
     return np.stack([a[0] + uv[:, 0] * ux - uv[:, 1] * uy, a[1] + uv[:, 0] * uy + uv[:, 1] * ux], axis=1)
 
@@ -1365,10 +1368,8 @@ def _chain_preset(rng: np.random.Generator, *, frames: int, image_size: tuple[in
         shift, rot = _base_drift(rng, frames)
         theta0 = rng.uniform(0, 2 * math.pi)
         local = chain_vertices(lengths, q, shift, theta0 + rot)
-        vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
-        if reach != 1.0:
-            vr = reach * vr
-        if not _segments_clear(local, radii if reach == 1.0 else reach * radii):
+        vr = reach * np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
+        if not _segments_clear(local, reach * radii):  # (x 1.0 leaves capsule radii exact)
             continue
         off = _place(local, vr, W, H, rng)
         if off is None:
