@@ -133,6 +133,22 @@ def box_sequences(noise: float = 4.0 / 255.0):
         yield f"box3_s{s}", box_arm(3, seed=s, noise_sigma=noise)
 
 
+def rerender(seq, *, seed: int = 1, name: str | None = None, **changes):
+    """A chain sequence rendered again from its own geometry, motion and scene
+    (``render_chain``), with ``changes`` to its arguments (e.g. ``background``,
+    ``occluder``); the noise is drawn anew from ``seed``."""
+    inf = seq.info
+    kw = dict(lengths=seq.lengths, radii=seq.radii, joint_angles=seq.joint_angles,
+              base_xy=inf["base_xy"], base_angle=inf["base_angle"], image_size=seq.image_size,
+              object_rgb=inf["object_rgb"], background=inf["background"], lighting=inf["lighting"],
+              shadow=inf["shadow"], noise_sigma=inf["noise_sigma"], blur_sigma=inf["blur_sigma"],
+              gain_jitter=inf["gain_jitter"], occluder=inf["occluders"] or None,
+              link_shape=inf.get("link_shape", "capsule"),
+              **{key: inf[key] for key in ("corner", "bevel", "hub") if key in inf})
+    kw.update(changes)
+    return render_chain(seed=seed, name=seq.name if name is None else name, **kw)
+
+
 def scaled(seq, k: float):
     """The same chain sequence rendered ``k`` times larger (image, links, shadow, blur; the
     motion and the scene as they were): the method's thresholds are relative to the parts'
@@ -142,14 +158,8 @@ def scaled(seq, k: float):
     if sh is not None:
         sh = dataclasses.replace(sh, offset=(sh.offset[0] * k, sh.offset[1] * k), blur_sigma=sh.blur_sigma * k)
     H, W = seq.frames.shape[1:3]
-    return render_chain(lengths=seq.lengths * k, radii=seq.radii * k, joint_angles=seq.joint_angles,
-                        base_xy=np.asarray(inf["base_xy"]) * k, base_angle=inf["base_angle"],
-                        image_size=(int(round(W * k)), int(round(H * k))), object_rgb=inf["object_rgb"],
-                        background=inf["background"], lighting=inf["lighting"], shadow=sh,
-                        noise_sigma=inf["noise_sigma"], blur_sigma=inf["blur_sigma"] * k,
-                        gain_jitter=inf["gain_jitter"], occluder=inf["occluders"] or None, seed=1,
-                        name=seq.name, link_shape=inf.get("link_shape", "capsule"),
-                        **{key: inf[key] for key in ("corner", "bevel", "hub") if key in inf})
+    return rerender(seq, lengths=seq.lengths * k, radii=seq.radii * k, base_xy=np.asarray(inf["base_xy"]) * k,
+                    image_size=(int(round(W * k)), int(round(H * k))), shadow=sh, blur_sigma=inf["blur_sigma"] * k)
 
 
 def main(argv=None) -> int:

@@ -26,11 +26,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import _read_png_labels, joint_errors, label_accuracy, write_rows  # noqa: E402
+from decomposition import _read_png_labels, joint_errors, label_accuracy, rerender, write_rows  # noqa: E402
 
 import dataclasses  # noqa: E402
 
-from torch_artseg.data import random_chain, render_chain, robot_arm_2link  # noqa: E402
+from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
@@ -72,12 +72,7 @@ def variant(seq, kind: str, *, seed: int = 0):
         bg = dataclasses.replace(bg, rgb=tuple(float(v) for v in np.clip(np.asarray(bg.rgb) * f + (0.15 if kind == "light" else 0.0), 0, 1)))
     else:
         raise ValueError(f"kind: expected 'close', 'light' or 'dark', got {kind!r}")
-    return render_chain(lengths=seq.lengths, radii=seq.radii, joint_angles=seq.joint_angles,
-                        base_xy=info["base_xy"], base_angle=info["base_angle"],
-                        image_size=seq.image_size, object_rgb=info["object_rgb"], background=bg,
-                        lighting=info["lighting"], shadow=info["shadow"], noise_sigma=info["noise_sigma"],
-                        blur_sigma=info["blur_sigma"], gain_jitter=info["gain_jitter"],
-                        occluder=occs if len(occs) else None, seed=seed, name=f"{seq.name}_{kind}")
+    return rerender(seq, background=bg, occluder=occs if len(occs) else None, seed=seed, name=f"{seq.name}_{kind}")
 
 
 def main(argv=None) -> int:
