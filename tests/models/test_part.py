@@ -470,6 +470,24 @@ def test_project_restores_valid_ranges(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_max_squareness_bounds_eps_in_project(dim):
+    q = _params(3, dim, seed=5)
+    eps = torch.tensor([0.3, 1.4, 1.9], dtype=F64)
+    q = q._replace(shape=q.shape._replace(eps=eps if dim == 2 else torch.stack([eps, eps.flip(0)], -1)))
+    free = PartModel.from_params(q)  # default bound 2.0: nothing moves
+    free.project_()
+    torch.testing.assert_close(free.eps.detach(), q.shape.eps, rtol=0, atol=0)
+    m = PartModel.from_params(q, max_squareness=1.0)
+    assert m.max_squareness == 1.0
+    m.project_()
+    torch.testing.assert_close(m.eps.detach(), q.shape.eps.clamp_max(1.0), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="max_squareness"):
+        PartModel(1, dim=dim, max_squareness=2.5)
+    with pytest.raises(ValueError, match="max_squareness"):
+        PartModel(1, dim=dim, max_squareness=0.05)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_normals_inside_forward_ad_level_fall_back_to_differences(dim):
     import torch.autograd.forward_ad as fwAD
 

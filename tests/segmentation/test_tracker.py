@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from torch_artseg.data import elastic_rod, robot_arm_2link
+from torch_artseg.data import elastic_rod, render_chain, robot_arm_2link
 from torch_artseg.io import Segmenter, extract_contour
-from torch_artseg.segmentation.tracker import ArticulatedTracker
+from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions
 
 
 def _run(seq, frames):
@@ -218,3 +218,27 @@ def test_settling_frames_weigh_less_in_a_joint():
     off = ArticulatedTracker(options=TrackerOptions(joint_settle_scale=1.0))
     assert off._settle_scale([0, 1, 2]).tolist() == [1.0, 1.0, 1.0]
     assert ArticulatedTracker(options=TrackerOptions(joint_settle_frames=0))._settle_scale([0]).tolist() == [1.0]
+
+
+def test_a_part_over_links_of_unequal_width_keeps_rounded_ends():
+    # a straight chain of a thin, a wide and a thin link: one superellipse over it fits
+    # best as a pointed (eps > 1) shape whose ends overshoot the data, and the new parts
+    # of its first split would inherit those ends; the tracker keeps eps <= 1
+    lengths, radii = [70.0, 84.0, 52.0], [[8.0, 8.0], [14.0, 14.0], [8.0, 8.0]]
+    seq = render_chain(lengths=lengths, radii=radii, joint_angles=np.zeros((1, 2)), base_xy=(40.0, 120.0),
+                       seed=0, name="thin_wide_thin")
+    s = Segmenter().segment(seq.frames[0])
+    pts = torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5))
+    extent = 0.5 * sum(lengths) + 8.0  # half the object's length, tip to tip
+    halves = {}
+    for bound in (1.0, 2.0):
+        tr = ArticulatedTracker(options=TrackerOptions(max_squareness=bound))
+        for _ in range(3):
+            tr.step(pts)
+        p = tr.parts[0].params
+        assert float(p.shape.eps[0]) <= bound + 1e-12
+        halves[bound] = float(p.half_length()[0])
+    # the rounded model's ends stay near the tips (within a thin link's half-width);
+    # the pointed one overshoots them by more than a wide link's half-width
+    assert abs(halves[1.0] - extent) < 8.0
+    assert halves[2.0] - extent > 14.0

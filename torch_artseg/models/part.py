@@ -350,6 +350,10 @@ class PartModel(nn.Module):
         n_nodes: FEM nodes, ``int`` along the contour in 2D or ``(nu, nv)`` in
             3D; ``0`` / ``None`` disables local deformations.
         dtype, device: of the parameters.
+        max_squareness: upper bound on ``eps`` kept by :meth:`project_` (default 2.0, the
+            diamond). ``eps <= 1`` keeps the ends of the major axis rounded (ellipse) or
+            square, never pointed: a pointed superellipse fitted to a part spanning
+            links of unequal width describes the width profile, not the part's ends.
 
     Defaults: unit ellipse (``a0 = 1, a1 = 0.5, a2 = 1, eps = 1``), no
     tapering, straight (``b0 = 0``), bending zone ``[-a2/3, a2/3]``, zero local
@@ -357,8 +361,11 @@ class PartModel(nn.Module):
     """
 
     def __init__(self, batch: int = 1, *, dim: int = 2, n_nodes: int | tuple[int, int] | None = 16,
-                 dtype: torch.dtype = torch.float32, device=None) -> None:
+                 dtype: torch.dtype = torch.float32, device=None, max_squareness: float = 2.0) -> None:
         super().__init__()
+        if not 0.1 < max_squareness <= 2.0:
+            raise ValueError(f"max_squareness: expected a value in (0.1, 2], got {max_squareness!r}")
+        self.max_squareness = float(max_squareness)
         if dim not in (2, 3):
             raise ValueError(f"dim: expected 2 or 3, got {dim}")
         if batch < 1:
@@ -428,14 +435,16 @@ class PartModel(nn.Module):
         return self
 
     @classmethod
-    def from_params(cls, p: PartParams, *, n_nodes: int | tuple[int, int] | None = None) -> "PartModel":
-        """Build a model holding copies of ``p``; ``n_nodes`` defaults to that of ``p.local``."""
+    def from_params(cls, p: PartParams, *, n_nodes: int | tuple[int, int] | None = None,
+                    max_squareness: float = 2.0) -> "PartModel":
+        """Build a model holding copies of ``p``; ``n_nodes`` defaults to that of ``p.local``;
+        ``max_squareness`` as in the constructor."""
         validate_params(p)
         d = p.dim
         if n_nodes is None and p.local is not None:
             n_nodes = p.local.shape[1] if d == 2 else tuple(p.local.shape[1:3])
         t = p.pose.translation
-        m = cls(t.shape[0], dim=d, n_nodes=n_nodes, dtype=t.dtype, device=t.device)
+        m = cls(t.shape[0], dim=d, n_nodes=n_nodes, dtype=t.dtype, device=t.device, max_squareness=max_squareness)
         return m.set_params(p)
 
     # -- evaluation ----------------------------------------------------------
@@ -525,7 +534,8 @@ class PartModel(nn.Module):
     def project_(self) -> None:
         """Project parameters back into their valid ranges (in place).
 
-        Sizes and squareness stay positive, quaternions unit, ``|taper| < 0.9``,
+        Sizes stay positive, the squareness in ``[0.1, max_squareness]``, quaternions
+        unit, ``|taper| < 0.9``,
         and the bending zone ``b1 <= b2`` stays in the part's interior: at least
         ``min(2 w, L/2)`` from either end (``L = a0 a2`` the half-length, ``w =
         a0 a1`` the half-width), so that a bend is never absorbed by the rounded
@@ -535,7 +545,7 @@ class PartModel(nn.Module):
         for a in (self.a0, self.a1, self.a2, self.a3):
             if a is not None:
                 a.clamp_(min=1e-6)
-        self.eps.clamp_(0.1, 2.0)
+        self.eps.clamp_(0.1, self.max_squareness)
         self.taper.clamp_(-0.9, 0.9)
         L = self.a0 * self.a2
         inner = L - torch.minimum(2.0 * self.a0 * self.a1, 0.5 * L)

@@ -69,6 +69,10 @@ class TrackerOptions:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
+    max_squareness: upper bound on the parts' squareness ``eps`` (default 1.0: ends
+    rounded or square, never pointed; a single part over a thin, a wide and a thin link
+    otherwise fits a pointed shape whose ends overshoot the data, and its children inherit
+    them; see :class:`~torch_artseg.models.part.PartModel`).
     joint_min_rotation: relative rotation (radians) over the joint's frames needed to
     establish it; joint_max_residual: its residual bound in half-widths (of a part whose
     position is uncertain by joint_noise: the bound is on the residual whitened by each
@@ -122,6 +126,7 @@ class TrackerOptions:
     pin_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
+    max_squareness: float = 1.0
     bending_stiffness: float = 0.002
     gate_prob: float | None = 0.999
     pose_noise: float = 0.05
@@ -377,7 +382,7 @@ class ArticulatedTracker:
         K = init.pose.translation.shape[0]
         N = points.shape[0]
         data = points.unsqueeze(0).expand(K, N, 2)
-        model = PartModel.from_params(init, n_nodes=None)
+        model = PartModel.from_params(init, n_nodes=None, max_squareness=o.max_squareness)
         u_s = contour_u_even(init.shape, o.n_samples)
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
                            robust_scale=o.robust_scale)
