@@ -289,6 +289,14 @@ def test_input_errors():
         fit_part(data.long())
     with pytest.raises(TypeError):
         fit_part(data, not_an_option=1)
+    # a 2D contour takes an int number of samples; a 3D grid an int or (nu, nv)
+    with pytest.raises(ValueError, match="n_samples"):
+        fit_part(data, n_samples=(8, 16))
+    with pytest.raises(ValueError, match="n_samples"):
+        fit_part(data, n_samples=4)
+    pts3 = torch.randn(1, 40, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    with pytest.raises(ValueError, match="n_samples"):
+        fit_part(pts3, n_samples=(8,))
 
 
 def test_fit_part_3d_superquadric_points():

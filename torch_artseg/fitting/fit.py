@@ -81,8 +81,8 @@ class FitResult(NamedTuple):
 class FitOptions:
     """Options of the fit (all keyword arguments of :func:`fit_part`).
 
-    n_samples: model samples for correspondences (2D contour points, or ``nu`` of the
-    3D grid); max_iter: Euler steps per stage; rtol: convergence tolerance on
+    n_samples: model samples for correspondences (2D: contour points, an int; 3D: the
+    ``(nu, nv)`` latitude x longitude grid, or an int ``nu`` for ``(nu, 2 nu)``); max_iter: Euler steps per stage; rtol: convergence tolerance on
     the relative energy decrease; robust / robust_scale: robust penalty, the
     scale relative to the part's half-width (``robust_scale * a0 a1``);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
@@ -93,7 +93,7 @@ class FitOptions:
     densely sampled contour, see :func:`closest_points`) or ``"segment"``.
     """
 
-    n_samples: int = 192
+    n_samples: int | tuple[int, int] = 192
     max_iter: int = 200
     rtol: float = 1e-5
     robust: str | None = None
@@ -184,7 +184,7 @@ def init_from_moments(points: Tensor, *, mask: Tensor | None = None, bend_zone: 
         GlobalDeformation(zero.clone(), b0, -bend_zone * a2, bend_zone * a2), None)
 
 
-def _samples_u(model: PartModel, n: int) -> Tensor:
+def _samples_u(model: PartModel, n: int | tuple[int, int]) -> Tensor:
     """Model coordinates of the samples: 2D ``(B, n)`` even in arc length on each
     part's starting shape; 3D the shared ``(N, 2)`` grid."""
     dt, dev = model.translation.dtype, model.translation.device
@@ -377,6 +377,12 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         raise ValueError(f"robust: expected one of (None, 'cauchy', 'huber'), got {options.robust!r}")
     if options.robust is not None and not options.robust_scale > 0:
         raise ValueError(f"robust_scale: expected > 0, got {options.robust_scale}")
+    ns = options.n_samples
+    if model.dim == 2 and not (isinstance(ns, int) and ns >= 8):
+        raise ValueError(f"n_samples: expected an int >= 8 for a 2D model, got {ns!r}")
+    if model.dim == 3 and not ((isinstance(ns, int) and ns >= 4) or (
+            isinstance(ns, tuple) and len(ns) == 2 and all(isinstance(k, int) and k >= 4 for k in ns))):
+        raise ValueError(f"n_samples: expected an int >= 4 or a (nu, nv) tuple of ints >= 4 for a 3D model, got {ns!r}")
     if options.search not in ("segment", "vertex"):
         raise ValueError(f"search: expected 'segment' or 'vertex', got {options.search!r}")
     n_data = w.sum(-1).clamp_min(1.0)
