@@ -20,6 +20,8 @@ Writes ``experiments/out/decomposition.csv`` and prints a table. ``--quick``
 runs a small subset; ``--heldout`` runs seeds never used while developing the tracker
 (``experiments/out/decomposition_heldout.csv``); ``--boxes`` runs arms of rectangular links,
 a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``);
+``--widths`` runs 3-link chains whose links differ strongly in width (thin next to wide,
+``experiments/out/decomposition_widths.csv``);
 ``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels);
 ``--noise S`` renders with sensor noise of S grey levels (default 4). Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
@@ -133,6 +135,22 @@ def box_sequences(noise: float = 4.0 / 255.0):
         yield f"box3_s{s}", box_arm(3, seed=s, noise_sigma=noise)
 
 
+#: Width patterns of :func:`width_sequences` (thin, mid, wide: radii 7.5, 11, 14.5 px).
+WIDTH_PATTERNS = {"twt": (7.5, 14.5, 7.5), "wtw": (14.5, 7.5, 14.5), "up": (7.5, 11.0, 14.5),
+                  "down": (14.5, 11.0, 7.5), "tww": (7.5, 14.5, 14.5), "wwt": (14.5, 14.5, 7.5)}
+
+
+def width_sequences(noise: float = 4.0 / 255.0):
+    """3-link chains whose links differ strongly in width (thin 7.5 px, wide 14.5 px
+    radius, the ends of the specified range): random chains of seeds never used while
+    developing, re-rendered with each pattern of :data:`WIDTH_PATTERNS` (a generalisation
+    check of the width steps between links)."""
+    for k, (pattern, radii) in enumerate(WIDTH_PATTERNS.items()):
+        seq = random_chain(3, seed=30 + k, noise_sigma=noise)
+        r = np.repeat(np.asarray(radii, dtype=np.float64)[:, None], 2, axis=1)
+        yield f"width_{pattern}_s{30 + k}", rerender(seq, radii=r, name=f"width_{pattern}")
+
+
 def rerender(seq, *, seed: int = 1, name: str | None = None, **changes):
     """A chain sequence rendered again from its own geometry, motion and scene
     (``render_chain``), with ``changes`` to its arguments (e.g. ``background``,
@@ -171,6 +189,9 @@ def main(argv=None) -> int:
                     help="run the held-out seeds instead (writes experiments/out/decomposition_heldout.csv)")
     ap.add_argument("--boxes", action="store_true",
                     help="run the rectangular-link arms instead (writes experiments/out/decomposition_boxes.csv)")
+    ap.add_argument("--widths", action="store_true",
+                    help="run 3-link chains of strongly unequal link widths instead "
+                         "(writes experiments/out/decomposition_widths.csv)")
     ap.add_argument("--scale", type=float, default=1.0,
                     help="render the chains this many times larger (rods are left out; the CSV stem gets _xK)")
     ap.add_argument("--noise", type=float, default=4.0,
@@ -184,8 +205,8 @@ def main(argv=None) -> int:
     root = Path(args.out)
     rows = []
     noise = args.noise / 255.0
-    seqs = (box_sequences(noise) if args.boxes else heldout_sequences(noise) if args.heldout
-            else sequences(args.quick, noise))
+    seqs = (box_sequences(noise) if args.boxes else width_sequences(noise) if args.widths
+            else heldout_sequences(noise) if args.heldout else sequences(args.quick, noise))
     for name, seq in seqs:
         if args.scale != 1.0:
             if name.startswith("rod"):
@@ -210,7 +231,8 @@ def main(argv=None) -> int:
                    fps=round(res.frames_per_second, 2))
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    stem = "decomposition_boxes" if args.boxes else "decomposition_heldout" if args.heldout else "decomposition"
+    stem = ("decomposition_boxes" if args.boxes else "decomposition_widths" if args.widths
+            else "decomposition_heldout" if args.heldout else "decomposition")
     if args.scale != 1.0:
         stem += f"_x{args.scale:g}"
     if args.noise != 4.0:
