@@ -217,3 +217,29 @@ def test_shaded_rim_leaves_a_flat_blurred_edge():
     on = Segmenter().segment(frame).mask
     off = Segmenter(shaded_rim=False).segment(frame).mask
     assert (on ^ off).sum() <= 0.005 * inside.sum()
+
+
+def _blotchy_scene(shapes, seed):
+    """The articulated object on a background with blotches a quadratic cannot follow."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    field = cv2.resize(rng.normal(0.0, 1.0, (5, 7)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    bg = (0.45 + 0.06 * field)[..., None] * np.array([1.0, 0.95, 0.9])
+    cov = shapes["coverage"](_articulated(shapes), h, w)[..., None]
+    img = bg * (1 - cov) + np.array([0.75, 0.68, 0.66]) * cov + rng.normal(0.0, 4 / 255, (h, w, 3))
+    return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8), cov[..., 0] > 0.5
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_local_background_follows_blotches(shapes, seed):
+    """The polynomial's residual on the blotches is not noise: corrected locally, the noise
+    scale is the sensor's and the silhouette holds the object and no blotch."""
+    img, truth = _blotchy_scene(shapes, seed)
+    on = Segmenter().segment(img)
+    off = Segmenter(local_background=False).segment(img)
+    true_noise = 4 / 255
+    assert float(off.noise.max()) > 1.4 * true_noise  # the blotches inflate it
+    assert abs(float(on.noise.mean()) - true_noise) < 0.3 * true_noise
+    assert iou(on.mask, truth) >= 0.95
+    assert (on.mask & ~truth).sum() < 0.03 * truth.sum()
+    assert iou(on.mask, truth) >= iou(off.mask, truth) - 0.005

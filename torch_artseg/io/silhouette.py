@@ -166,6 +166,12 @@ class Segmenter:
             ``weak_threshold`` (default 4) noise units of that average, and is not shadow;
             at most 3 rings are added. Off where the object's colour and the background's
             have the same chromaticity (a shading line through the background).
+        local_background: correct the polynomial background locally (default True): its
+            residual on this frame's background pixels is smoothed (normalised Gaussian
+            convolution, sigma the object's largest half-width, at least 4 px) and added,
+            so that background structure a low-degree polynomial cannot follow (blotches,
+            uneven light) neither counts as object nor inflates the noise scale that the
+            thresholds are in units of; the object is then separated again.
     """
 
     def __init__(
@@ -183,11 +189,13 @@ class Segmenter:
         weak_threshold: float | None = 4.0,
         edge_contrast: str = "interior",
         shaded_rim: bool = True,
+        local_background: bool = True,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
         self.edge_contrast = edge_contrast
         self.shaded_rim = bool(shaded_rim)
+        self.local_background = bool(local_background)
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
         self.contrast_fraction = contrast_fraction
@@ -439,22 +447,13 @@ class Segmenter:
         h, w = img.shape[:2]
         n_pix = h * w
         bg = self._eval(self._coef)
-        z, shadow = self._distance(img, bg, self._noise)
-        step = self._grids["fine"][0]
-        t_mid = self._threshold(z[::step, ::step][~shadow[::step, ::step]])
-        if not np.isfinite(t_mid):
-            raise InputError(f"no object found in {what}: nothing differs from the background")
-        t_low = max(self.min_noise_threshold, 0.5 * t_mid)
-        coarse = ((z > t_low) & ~shadow).astype(np.uint8)
-        coarse = cv2.morphologyEx(coarse, cv2.MORPH_OPEN, self._kernel3)
-        coarse, big = _keep_components(coarse, self.keep_ratio)
-        if big < max(4, self.min_area * n_pix):
-            raise InputError(
-                f"no object found in {what}: the largest region that differs from the "
-                f"background has {big} pixels (expected at least {self.min_area:.2%} of the image)"
-            )
-        if self.fill_holes:
-            coarse = _fill_holes(coarse)
+        noise = self._noise
+        z, shadow = self._distance(img, bg, noise)
+        coarse, t_mid, t_low = self._coarse(z, shadow, what)
+        if self.local_background:
+            bg, noise = self._local_background(img, bg, z, shadow, coarse, t_mid)
+            z, shadow = self._distance(img, bg, noise)
+            coarse, t_mid, t_low = self._coarse(z, shadow, what)
         core = cv2.erode(coarse, self._kernel5)
         if not core.any():
             core = coarse
@@ -488,7 +487,7 @@ class Segmenter:
         if self.weak_threshold is not None:
             mask = self._grow_faint(mask, z, score, img, bg)
         if self.shaded_rim:
-            mask = self._grow_shaded(mask, score, img, bg)
+            mask = self._grow_shaded(mask, score, img, bg, noise)
         mask, big = _keep_components(mask, self.keep_ratio)
         if self.fill_holes:
             mask = _fill_holes(mask)
@@ -502,10 +501,66 @@ class Segmenter:
             mask=mask.astype(bool),
             score=score,
             background=bg,
-            noise=self._noise.copy(),
+            noise=noise.copy(),
             threshold=float(t_low),
         )
         return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5))
+
+    def _coarse(self, z: np.ndarray, shadow: np.ndarray, what: str) -> tuple[np.ndarray, float, float]:
+        """The object's coarse region (uint8, holes filled), the contrast threshold and
+        the low threshold (noise units), from the distances ``z`` and shadow flags."""
+        step = self._grids["fine"][0]
+        t_mid = self._threshold(z[::step, ::step][~shadow[::step, ::step]])
+        if not np.isfinite(t_mid):
+            raise InputError(f"no object found in {what}: nothing differs from the background")
+        t_low = max(self.min_noise_threshold, 0.5 * t_mid)
+        coarse = ((z > t_low) & ~shadow).astype(np.uint8)
+        coarse = cv2.morphologyEx(coarse, cv2.MORPH_OPEN, self._kernel3)
+        coarse, big = _keep_components(coarse, self.keep_ratio)
+        if big < max(4, self.min_area * z.size):
+            raise InputError(
+                f"no object found in {what}: the largest region that differs from the "
+                f"background has {big} pixels (expected at least {self.min_area:.2%} of the image)"
+            )
+        if self.fill_holes:
+            coarse = _fill_holes(coarse)
+        return coarse, t_mid, t_low
+
+    def _local_background(self, img: np.ndarray, bg: np.ndarray, z: np.ndarray, shadow: np.ndarray,
+                          coarse: np.ndarray, t_mid: float) -> tuple[np.ndarray, np.ndarray]:
+        """The polynomial background plus its smoothed residual on this frame's background
+        pixels, and the noise scale (3,) of what is left (see ``local_background``)."""
+        hw = float(cv2.distanceTransform(coarse, cv2.DIST_L2, 3).max())
+        sigma = max(4.0, hw)
+        # background: away from the object (a margin for its blurred edge), not shadow, and
+        # not another thing that differs clearly (an occluder)
+        keep = (cv2.dilate(coarse, self._kernel5, iterations=2) == 0) & ~shadow & (z < 3.0)
+        if int(keep.sum()) < 50:
+            return bg, self._noise
+        h, w = coarse.shape
+        # the smoothing is done on a grid coarser by about sigma / 4 (then interpolated back)
+        f = max(1, int(sigma // 4))
+        wgt = keep.astype(np.float32)
+        res = cv2.subtract(img, bg) * wgt[..., None]
+        if f > 1:
+            size = (max(1, w // f), max(1, h // f))
+            res_s = cv2.resize(res, size, interpolation=cv2.INTER_AREA)
+            wgt_s = cv2.resize(wgt, size, interpolation=cv2.INTER_AREA)
+        else:
+            res_s, wgt_s = res, wgt
+        num = cv2.GaussianBlur(res_s, (0, 0), sigma / f)
+        den = cv2.GaussianBlur(wgt_s, (0, 0), sigma / f)
+        corr = num / np.maximum(den, np.float32(1e-4))[..., None]
+        if f > 1:
+            corr = cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
+        bg2 = cv2.add(bg, corr.astype(np.float32))
+        step = self._grids["fine"][0]
+        sub = keep[::step, ::step]
+        r = cv2.subtract(img, bg2)[::step, ::step][sub]
+        if len(r) < 50:
+            return bg, self._noise
+        _, mad = self._mad(r)
+        return bg2, np.maximum(mad, self._noise_floor).astype(np.float32)
 
     def _grow_faint(self, mask: np.ndarray, z: np.ndarray, score: np.ndarray, img: np.ndarray,
                     bg: np.ndarray) -> np.ndarray:
@@ -576,12 +631,13 @@ class Segmenter:
             faint_edge = (near > 0) & (near < 6.0 * wt)
         return grown
 
-    def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray) -> np.ndarray:
+    def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray,
+                     noise: np.ndarray) -> np.ndarray:
         """Add the object's shaded rim (see ``shaded_rim``), in the object's bounding box."""
         x0, y0, x1, y1 = _box_around(mask, 8)
         box = (slice(y0, y1), slice(x0, x1))
         grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(img[box]),
-                                 np.ascontiguousarray(bg[box]), self._noise,
+                                 np.ascontiguousarray(bg[box]), noise,
                                  min_distance=4.0 if self.weak_threshold is None else float(self.weak_threshold),
                                  shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
         out = mask.copy()
