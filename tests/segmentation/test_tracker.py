@@ -242,3 +242,57 @@ def test_a_part_over_links_of_unequal_width_keeps_rounded_ends():
     # the pointed one overshoots them by more than a wide link's half-width
     assert abs(halves[1.0] - extent) < 8.0
     assert halves[2.0] - extent > 14.0
+
+
+def _link_match(seq, t, params):
+    """For each part: (distance of its centre to the nearest true link's axis segment,
+    angle between the part's axis and that link, in degrees)."""
+    V = seq.link_axes[t]
+    out = []
+    for i in range(params.pose.translation.shape[0]):
+        c = params.pose.translation[i].numpy()
+        ang = float(params.pose.rotation[i])
+        axis = np.array([-np.sin(ang), np.cos(ang)])
+        best = None
+        for k in range(V.shape[0] - 1):
+            a, b = V[k], V[k + 1]
+            u = (b - a) / np.linalg.norm(b - a)
+            s = np.clip((c - a) @ u, 0.0, np.linalg.norm(b - a))
+            d = float(np.linalg.norm(c - (a + s * u)))
+            dang = float(np.degrees(np.arccos(min(1.0, abs(axis @ u)))))
+            if best is None or d < best[0]:
+                best = (d, dang, k)
+        out.append(best)
+    return out
+
+
+@pytest.fixture(scope="module")
+def arm_contours():
+    seq = robot_arm_2link(seed=0, frames=48)
+    seg = Segmenter()
+    pts = []
+    for t in range(48):
+        s = seg.segment(seq.frames[t])
+        pts.append(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+    return seq, pts
+
+
+@pytest.mark.parametrize("reacquire", [True, False])
+def test_a_lost_part_is_reacquired(reacquire, arm_contours):
+    # a part whose data slid onto its neighbour (as behind an occluder) is turned about its
+    # joint back onto the contour that no part explains; without that it stays lost
+    seq, pts = arm_contours
+    opts = TrackerOptions() if reacquire else TrackerOptions(reacquire_fraction=None)
+    tr = ArticulatedTracker(options=opts)
+    for t in range(40):
+        tr.step(pts[t])
+    assert len(tr.parts) == 2 and tr.joints
+    a, b = tr.parts
+    b.params = b.params._replace(pose=a.params.pose)  # lost: on top of the other part
+    b.pose_filter = None
+    for t in range(40, 48):
+        st = tr.step(pts[t])
+    match = _link_match(seq, 47, st.params)
+    links = {k for _, _, k in match}
+    ok = len(links) == 2 and all(d < 10.0 and dang < 15.0 for d, dang, _ in match)
+    assert ok == reacquire, match

@@ -97,7 +97,12 @@ class TrackerOptions:
     (acceleration), in half-widths (translations) and in half-widths per half-length
     (angles). coast_fraction: a part keeping less than this fraction of its usual data
     coasts on its prediction; pin_coasting: such a part stays joined to its neighbours
-    that see their data (default True).
+    that see their data (default True). reacquire_fraction / reacquire_frames: when at
+    least this fraction of the contour (default 0.2) lies farther than a half-width from
+    every part's outline for this many frames in a row (default 2), outside frames known
+    to be occluded, the part with the least support relative to its usual one is turned
+    about its joint onto those data (None: never; a part that slid onto its neighbour
+    behind an occluder is otherwise not found again).
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -135,6 +140,8 @@ class TrackerOptions:
     gate_width: float = 0.1
     max_coast: int = 4
     velocity_damping: float = 0.7
+    reacquire_fraction: float | None = 0.2
+    reacquire_frames: int = 2
 
 
 @dataclass
@@ -335,6 +342,7 @@ class ArticulatedTracker:
         self.splits: list[SplitEvent] = []
         self._next_part = 1
         self._next_joint = 1
+        self._unexplained = 0  # consecutive frames with contour that no part explains
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
@@ -530,8 +538,9 @@ class ArticulatedTracker:
         self._filter(init)
         if occluded is None:
             occluded = not allow_split
-        split = self._monitor(points, model, weights, t) if allow_split else None
-        if split is not None:
+        moved = not occluded and self._reacquire(points, model, weights)
+        split = self._monitor(points, model, weights, t) if allow_split and not moved else None
+        if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
             model, weights, rms = self._fit(points, init, ids)
@@ -540,6 +549,63 @@ class ArticulatedTracker:
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
+
+    def _reacquire(self, points: Tensor, model: PartModel, weights: Tensor) -> bool:
+        """Give a lost part back the contour that no part explains.
+
+        A part whose data slid away (e.g. onto its neighbour while an occluder hid it) is
+        not found again by its own fit. When, for ``reacquire_frames`` frames in a row, at
+        least ``reacquire_fraction`` of the contour lies farther than a half-width from
+        every part's outline, the part with the least support relative to its usual one is
+        turned about its joint with a part that sees its data so that its axis points at
+        those data (its shape is kept, its pose filter restarts). Returns whether a part
+        was moved (the frame is then fitted again)."""
+        o = self.options
+        if o.reacquire_fraction is None or len(self.parts) < 2:
+            return False
+        with torch.no_grad():
+            sm = model.sample(o.n_samples, with_normals=False, even=True)
+            K = len(self.parts)
+            d = closest_points(points.unsqueeze(0).expand(K, -1, -1), sm.points, search="vertex").sq_dist.sqrt()
+            hw = torch.stack([p.params.shape.a0[0] * p.params.shape.a1[0] for p in self.parts])
+            far = (d > hw.unsqueeze(-1)).all(0)
+        self._unexplained = self._unexplained + 1 if float(far.to(d.dtype).mean()) >= o.reacquire_fraction else 0
+        if self._unexplained < o.reacquire_frames:
+            return False
+        ratios = []
+        for i, part in enumerate(self.parts):
+            usual = float(torch.tensor(part.support[-10:]).median()) if len(part.support) >= 3 else None
+            ratios.append(float(weights[i].sum()) / usual if usual else math.inf)
+        i = min(range(K), key=lambda k: ratios[k])
+        lost = self.parts[i]
+        for j in self.joints:
+            if lost.id not in (j.a, j.b):
+                continue
+            other = j.b if lost.id == j.a else j.a
+            if self.part(other).coasting:
+                continue
+            xj = self._joint_point(j, other)
+            pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
+            side = j.side_a if j.a == lost.id else j.side_b
+            target = points[far].mean(0)
+            u = target - xj
+            if float(u.norm()) < float(hw[i]):
+                return False
+            u = u / u.norm()
+            # the model's +y axis points from the joint end (side) towards the free end
+            u = u if side < 0 else -u
+            p = lost.params
+            angle = torch.atan2(-u[0], u[1]).reshape(1)
+            straight = p._replace(pose=p.pose._replace(rotation=angle),
+                                  deformation=p.deformation._replace(b0=torch.zeros_like(p.deformation.b0)))
+            R, c = _frame_of(straight, side)
+            shift = xj - (c[0] + R[0] @ pj)
+            lost.params = straight._replace(pose=straight.pose._replace(
+                translation=straight.pose.translation + shift))
+            lost.pose_filter, lost.prev, lost.coasting = None, None, False
+            self._unexplained = 0
+            return True
+        return False
 
     # ------------------------------------------------------------------ prediction, gating
     def _pose_noise(self, p: PartParams) -> tuple[Tensor, Tensor]:
