@@ -166,6 +166,11 @@ class Part:
     def age(self) -> int:
         return len(self.rms_history)
 
+    def usual_support(self) -> float | None:
+        """The part's usual data weight: the median over its last 10 frames that did not
+        coast (None before 3 such frames)."""
+        return float(torch.tensor(self.support[-10:]).median()) if len(self.support) >= 3 else None
+
     def baseline(self, n: int) -> float:
         """The part's baseline error of fit: the lowest median rms over ``n`` consecutive
         earlier frames (the current frame excluded). A straight part's first frames give
@@ -433,18 +438,23 @@ class ArticulatedTracker:
         for part in self.parts:
             if not part.coasting:
                 continue
-            gaps = []
-            for j in self.joints:
-                if part.id not in (j.a, j.b):
-                    continue
-                other = j.b if part.id == j.a else j.a
-                if self.part(other).coasting:
-                    continue
-                gaps.append(self._joint_point(j, other) - self._joint_point(j, part.id))
+            gaps = [self._joint_point(j, other) - self._joint_point(j, part.id)
+                    for j, other in self._seen_joints(part.id)]
             if gaps:
                 shift = torch.stack(gaps).mean(0)
                 p = part.params
                 part.params = p._replace(pose=p.pose._replace(translation=p.pose.translation + shift))
+
+    def _seen_joints(self, pid: int) -> list:
+        """``(joint, other part id)`` for the joints of part ``pid`` whose other part is not
+        coasting (sees its data)."""
+        out = []
+        for j in self.joints:
+            if pid in (j.a, j.b):
+                other = j.b if pid == j.a else j.a
+                if not self.part(other).coasting:
+                    out.append((j, other))
+        return out
 
     def _coasting(self, ids: list[int], weights: Tensor) -> Tensor:
         """``(K,)`` bool: parts whose data support fell below ``coast_fraction`` of their
@@ -454,7 +464,7 @@ class ArticulatedTracker:
         for i, pid in enumerate(ids):
             part = self.part(pid)
             sup = float(weights[i].sum())
-            usual = float(torch.tensor(part.support[-10:]).median()) if len(part.support) >= 3 else None
+            usual = part.usual_support()
             part.coasting = usual is not None and sup < o.coast_fraction * usual
             part.coast_frames = part.coast_frames + 1 if part.coasting else 0
             out[i] = part.coasting
@@ -574,16 +584,11 @@ class ArticulatedTracker:
             return False
         ratios = []
         for i, part in enumerate(self.parts):
-            usual = float(torch.tensor(part.support[-10:]).median()) if len(part.support) >= 3 else None
+            usual = part.usual_support()
             ratios.append(float(weights[i].sum()) / usual if usual else math.inf)
         i = min(range(K), key=lambda k: ratios[k])
         lost = self.parts[i]
-        for j in self.joints:
-            if lost.id not in (j.a, j.b):
-                continue
-            other = j.b if lost.id == j.a else j.a
-            if self.part(other).coasting:
-                continue
+        for j, other in self._seen_joints(lost.id):
             xj = self._joint_point(j, other)
             pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
             side = j.side_a if j.a == lost.id else j.side_b
