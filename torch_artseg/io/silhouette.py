@@ -451,7 +451,7 @@ class Segmenter:
         z, shadow = self._distance(img, bg, noise)
         coarse, t_mid, t_low = self._coarse(z, shadow, what)
         if self.local_background:
-            bg, noise = self._local_background(img, bg, z, shadow, coarse, t_mid)
+            bg, noise = self._local_background(img, bg, z, shadow, coarse)
             z, shadow = self._distance(img, bg, noise)
             coarse, t_mid, t_low = self._coarse(z, shadow, what)
         core = cv2.erode(coarse, self._kernel5)
@@ -527,7 +527,7 @@ class Segmenter:
         return coarse, t_mid, t_low
 
     def _local_background(self, img: np.ndarray, bg: np.ndarray, z: np.ndarray, shadow: np.ndarray,
-                          coarse: np.ndarray, t_mid: float) -> tuple[np.ndarray, np.ndarray]:
+                          coarse: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The polynomial background plus its smoothed residual on this frame's background
         pixels, and the noise scale (3,) of what is left (see ``local_background``)."""
         hw = float(cv2.distanceTransform(coarse, cv2.DIST_L2, 3).max())

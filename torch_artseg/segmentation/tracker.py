@@ -548,8 +548,10 @@ class ArticulatedTracker:
         self._filter(init)
         if occluded is None:
             occluded = not allow_split
-        moved = not occluded and self._reacquire(points, model, weights)
-        split = self._monitor(points, model, weights, t) if allow_split and not moved else None
+        # the data's nearest points on every part's outline: read by re-acquisition and the monitor
+        match = self._outline_match(points, model) if allow_split or not occluded else None
+        moved = not occluded and self._reacquire(points, weights, match)
+        split = self._monitor(points, model, weights, t, match) if allow_split and not moved else None
         if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
@@ -560,7 +562,15 @@ class ArticulatedTracker:
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
 
-    def _reacquire(self, points: Tensor, model: PartModel, weights: Tensor) -> bool:
+    def _outline_match(self, points: Tensor, model: PartModel):
+        """Each part's outline samples (even in arc length) and the nearest point on each
+        part's outline of every datum (:func:`closest_points` over ``(K, N)``)."""
+        with torch.no_grad():
+            sm = model.sample(self.options.n_samples, with_normals=False, even=True)
+            corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points, search="vertex")
+        return sm, corr
+
+    def _reacquire(self, points: Tensor, weights: Tensor, match) -> bool:
         """Give a lost part back the contour that no part explains.
 
         A part whose data slid away (e.g. onto its neighbour while an occluder hid it) is
@@ -573,12 +583,10 @@ class ArticulatedTracker:
         o = self.options
         if o.reacquire_fraction is None or len(self.parts) < 2:
             return False
-        with torch.no_grad():
-            sm = model.sample(o.n_samples, with_normals=False, even=True)
-            K = len(self.parts)
-            d = closest_points(points.unsqueeze(0).expand(K, -1, -1), sm.points, search="vertex").sq_dist.sqrt()
-            hw = torch.stack([p.params.shape.a0[0] * p.params.shape.a1[0] for p in self.parts])
-            far = (d > hw.unsqueeze(-1)).all(0)
+        K = len(self.parts)
+        d = match[1].sq_dist.sqrt()
+        hw = torch.stack([p.params.shape.a0[0] * p.params.shape.a1[0] for p in self.parts])
+        far = (d > hw.unsqueeze(-1)).all(0)
         self._unexplained = self._unexplained + 1 if float(far.to(d.dtype).mean()) >= o.reacquire_fraction else 0
         if self._unexplained < o.reacquire_frames:
             return False
@@ -588,11 +596,11 @@ class ArticulatedTracker:
             ratios.append(float(weights[i].sum()) / usual if usual else math.inf)
         i = min(range(K), key=lambda k: ratios[k])
         lost = self.parts[i]
+        target = points[far].mean(0)
         for j, other in self._seen_joints(lost.id):
             xj = self._joint_point(j, other)
             pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
             side = j.side_a if j.a == lost.id else j.side_b
-            target = points[far].mean(0)
             u = target - xj
             if float(u.norm()) < float(hw[i]):
                 return False
@@ -705,13 +713,11 @@ class ArticulatedTracker:
             part.params = new
 
     # ------------------------------------------------------------------ monitor / split
-    def _monitor(self, points: Tensor, model: PartModel, weights: Tensor, t: int) -> SplitEvent | None:
+    def _monitor(self, points: Tensor, model: PartModel, weights: Tensor, t: int, match) -> SplitEvent | None:
         o = self.options
         if len(self.parts) + 1 > o.max_parts:
             return None
-        with torch.no_grad():
-            sm = model.sample(o.n_samples, with_normals=False, even=True)
-            corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points, search="vertex")
+        sm, corr = match
         best = None
         gap = self._near_gap(points)
         for i, part in enumerate(self.parts):
