@@ -180,6 +180,23 @@ def scaled(seq, k: float):
                     image_size=(int(round(W * k)), int(round(H * k))), shadow=sh, blur_sigma=inf["blur_sigma"] * k)
 
 
+def result_row(name: str, seq, out: Path, res, truth: np.ndarray | None = None) -> dict:
+    """The metrics of one run (results folder ``out``, :func:`run_sequence`'s ``res``)
+    against ``seq``'s ground truth; ``truth``: true labels ``(T, H, W)`` instead of
+    ``seq.labels`` (frames drawn by another renderer)."""
+    summary = json.loads((out / "summary.json").read_text())
+    truth = seq.labels if truth is None else truth
+    T = truth.shape[0]
+    labels = _read_png_labels(out / "labels", T)
+    q = slice(T - T // 4, T)
+    return dict(sequence=name, true_parts=seq.n_links, parts=len(summary["parts"]),
+                joints_found=len(summary["joints"]),
+                joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
+                label_acc_last_quarter=round(label_accuracy(truth[q], labels[q]), 4),
+                split_delay=";".join(str(d) for d in split_delays(seq, summary)),
+                fps=round(res.frames_per_second, 2))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -216,19 +233,7 @@ def main(argv=None) -> int:
         frames_dir = run_dir / "frames"
         write_synthetic_frames(seq, frames_dir)
         res = run_sequence(open_frames(frames_dir), run_dir / "result")
-        out = run_dir / "result"
-        summary = json.loads((out / "summary.json").read_text())
-        T = seq.frames.shape[0]
-        labels = _read_png_labels(out / "labels", T)
-        q = slice(T - T // 4, T)
-        acc = label_accuracy(seq.labels[q], labels[q])
-        jerr = joint_errors(seq, out)
-        row = dict(sequence=name, true_parts=seq.n_links, parts=len(summary["parts"]),
-                   joints_found=len(summary["joints"]),
-                   joint_err_median_px=";".join(f"{e:.2f}" for e in jerr),
-                   label_acc_last_quarter=round(acc, 4),
-                   split_delay=";".join(str(d) for d in split_delays(seq, summary)),
-                   fps=round(res.frames_per_second, 2))
+        row = result_row(name, seq, run_dir / "result", res)
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     stem = ("decomposition_boxes" if args.boxes else "decomposition_widths" if args.widths

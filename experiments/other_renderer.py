@@ -18,7 +18,6 @@ default all of :data:`STYLES`), ``--seeds`` the motion seeds.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import _read_png_labels, joint_errors, label_accuracy, split_delays, write_rows  # noqa: E402
+from decomposition import result_row, write_rows  # noqa: E402
 
 from torch_artseg.data import random_chain  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
@@ -148,16 +147,7 @@ def main(argv=None) -> int:
                     cv2.imwrite(str(fd / f"{t:04d}.png"), f[..., ::-1])
                 out = root / name / "result"
                 res = run_sequence(open_frames(fd), out)
-                summary = json.loads((out / "summary.json").read_text())
-                T = frames.shape[0]
-                q = slice(T - T // 4, T)
-                acc = label_accuracy(labels[q], _read_png_labels(out / "labels", T)[q])
-                row = dict(sequence=name, true_parts=n_links, parts=len(summary["parts"]),
-                           joints_found=len(summary["joints"]),
-                           joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
-                           label_acc_last_quarter=round(acc, 4),
-                           split_delay=";".join(str(d) for d in split_delays(seq, summary)),
-                           fps=round(res.frames_per_second, 2))
+                row = result_row(name, seq, out, res, truth=labels)
                 rows.append(row)
                 print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     path = Path("experiments/out/other_renderer.csv") if args.out == ap.get_default("out") \
