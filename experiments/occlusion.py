@@ -7,7 +7,8 @@ parts at the end, median joint error over all frames once established
 (occluded ones included), label accuracy on the *visible* object pixels over
 the last quarter and over the occluded frames (for the clear run: the same frames
 and the pixels visible in the occluded run, like for like), and the fraction of
-occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv``.
+occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (with
+``--out DIR``: ``DIR/occlusion.csv``).
 
 ``--variants`` adds re-renderings of some sequences (same chain, motion and occluder
 path) that the generator does not draw: an occluder whose colour is close to the
@@ -112,7 +113,10 @@ def main(argv=None) -> int:
                 row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
             rows.append(row)
             print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    write_rows(rows, Path("experiments/out/occlusion.csv"))
+    # like decomposition.py: the default folder's table is experiments/out/occlusion.csv,
+    # another --out folder gets its own (a trial run does not overwrite the reference table)
+    path = Path("experiments/out/occlusion.csv") if args.out == ap.get_default("out") else Path(args.out) / "occlusion.csv"
+    write_rows(rows, path)
     return 0
 
 

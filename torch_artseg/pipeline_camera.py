@@ -519,6 +519,10 @@ def estimate_motion_plane(camera: PerspectiveCamera, frames: list[_Frame], *, re
     widths = (_rays_cam(K, wc), wh, wl)
     best, best_cost = _search_plane(dp, dq, link, scale, max_tilt, widths)
     cost0 = float(_plane_cost(fronto[None], dp, dq, link, scale, widths)[0])
+    logger.debug("motion plane: best tilt %.1f deg (direction %.1f deg) from %d link lengths, robust cost "
+                 "%.4g against %.4g for the fronto-parallel plane (ratio %.3g; tilt_evidence %.3g)",
+                 math.degrees(float(best[0])), math.degrees(float(best[1])), len(p), best_cost, cost0,
+                 best_cost / max(cost0, 1e-300), tilt_evidence)
     if best_cost >= tilt_evidence * cost0:
         plane = _to_world_plane(camera, fronto.to(camera.K), p_cam.to(camera.K))
         return PlaneEstimate(plane, 0.0, "fronto_parallel", cost0, int(len(p)))
