@@ -308,8 +308,8 @@ def _straight_axes(frames: list[_Frame], min_points: int) -> dict[tuple[int, int
         R = p.rotation_matrix()
         for k, pid in enumerate(ids):
             prev[pid] = p.select(slice(k, k + 1))
-            out[(fr.t, pid)] = (p.pose.translation[k], R[k, :, 1], (p.shape.a0 * p.shape.a2)[k],
-                                (p.shape.a0 * p.shape.a1)[k])
+            out[(fr.t, pid)] = (p.pose.translation[k], R[k, :, 1], p.half_length()[k],
+                                p.half_width()[k])
     return out
 
 
@@ -680,7 +680,7 @@ def _solve_joints(frames: list[_Frame], lift: _Lift, middle: set[int], *, joint_
             continue
         pa = cat_params([lift.params[(t, a)] for t in ts])
         pb = cat_params([lift.params[(t, b)] for t in ts])
-        hwa, hwb = (pa.shape.a0 * pa.shape.a1).median(), (pb.shape.a0 * pb.shape.a1).median()
+        hwa, hwb = pa.half_width().median(), pb.half_width().median()
         hw = torch.minimum(hwa, hwb)
         Ra, Rb = pa.rotation_matrix(), pb.rotation_matrix()
         noise = (link_point_noise(Ra, joint_noise * hw, (axial_noise if a in middle else joint_noise) * hw)
@@ -730,7 +730,7 @@ def _adjacent_pairs(frames: list[_Frame], *, min_contact: float = 1.0, min_fract
         hw = {}
         for i, pid in enumerate(fr.ids):
             if pid in final:
-                hw[pid] = float((fr.params.shape.a0 * fr.params.shape.a1)[i])
+                hw[pid] = float(fr.params.half_width()[i])
         pairs_px: dict[tuple[int, int], int] = {}
         for u, v in ((lab[:, :-1], lab[:, 1:]), (lab[:-1, :], lab[1:, :])):
             sel = (u != v) & (u > 0) & (v > 0)
@@ -767,7 +767,7 @@ def _joint_discrepancy(frames: list[_Frame], lift: _Lift, key: tuple[int, int, i
             xa = pa.pose.translation[0] + pa.rotation_matrix()[0] @ sol[0]
             xb = pb.pose.translation[0] + pb.rotation_matrix()[0] @ sol[1]
             d.append(float((xa - xb).norm()))
-            hw.append(min(float(pa.shape.a0[0] * pa.shape.a1[0]), float(pb.shape.a0[0] * pb.shape.a1[0])))
+            hw.append(min(float(pa.half_width()[0]), float(pb.half_width()[0])))
     if not d:
         return float("inf")
     return float(np.median(d) / np.median(hw))

@@ -81,6 +81,7 @@ def test_typed_containers_and_public_api():
     assert p.pose.translation is m.translation and p.local is m.local  # live, autograd-connected
     assert p.rotation_matrix().shape == (3, 2, 2)
     torch.testing.assert_close(p.half_length(), m.a0 * m.a2)
+    torch.testing.assert_close(p.half_width(), m.a0 * m.a1)
     q = _params(3, 2, seed=1)
     torch.testing.assert_close(q.bending_angle(), q.deformation.b0 * (q.deformation.b2 - q.deformation.b1))
     d = m.params.detach()

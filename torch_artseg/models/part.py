@@ -97,6 +97,10 @@ class PartParams(NamedTuple):
         """``(B,)`` half-length along the major axis, ``a0 a2``."""
         return self.shape.a0 * self.shape.a2
 
+    def half_width(self) -> Tensor:
+        """``(B,)`` half-width across the major axis (along x), ``a0 a1``."""
+        return self.shape.a0 * self.shape.a1
+
     def bending_angle(self) -> Tensor:
         """``(B,)`` total bending angle ``b0 (b2 - b1)``, radians."""
         d = self.deformation

@@ -174,7 +174,7 @@ def capsules(params, part_ids: Sequence[int], joints: Sequence = (), *, n_axis: 
     from ..geometry.deformations import piecewise_bend
 
     with torch.no_grad():
-        hw_t = params.shape.a0 * params.shape.a1
+        hw_t = params.half_width()
         reach = (params.half_length() - hw_t).clamp_min(0.0)
         s = torch.linspace(-1.0, 1.0, n_axis, dtype=reach.dtype, device=reach.device)
         y = reach.unsqueeze(-1) * s  # (B, n) along the undeformed axis

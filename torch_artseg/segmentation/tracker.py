@@ -479,7 +479,7 @@ class ArticulatedTracker:
         o = self.options
         p = model.params.detach()
         R, c = _frame_of(p)
-        hw = (p.shape.a0 * p.shape.a1)
+        hw = p.half_width()
         hl = p.half_length()
         q = ((points.unsqueeze(0) - c.unsqueeze(1)).unsqueeze(-2) * R.transpose(-1, -2).unsqueeze(1)).sum(-1)
         reach = (hl - hw).clamp_min(0.0).unsqueeze(-1)
@@ -585,7 +585,7 @@ class ArticulatedTracker:
             return False
         K = len(self.parts)
         d = match[1].sq_dist.sqrt()
-        hw = torch.stack([p.params.shape.a0[0] * p.params.shape.a1[0] for p in self.parts])
+        hw = torch.stack([p.params.half_width()[0] for p in self.parts])
         far = (d > hw.unsqueeze(-1)).all(0)
         self._unexplained = self._unexplained + 1 if float(far.to(d.dtype).mean()) >= o.reacquire_fraction else 0
         if self._unexplained < o.reacquire_frames:
@@ -596,35 +596,35 @@ class ArticulatedTracker:
             ratios.append(float(weights[i].sum()) / usual if usual else math.inf)
         i = min(range(K), key=lambda k: ratios[k])
         lost = self.parts[i]
-        target = points[far].mean(0)
-        for j, other in self._seen_joints(lost.id):
-            xj = self._joint_point(j, other)
-            pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
-            side = j.side_a if j.a == lost.id else j.side_b
-            u = target - xj
-            if float(u.norm()) < float(hw[i]):
-                return False
-            u = u / u.norm()
-            # the model's +y axis points from the joint end (side) towards the free end
-            u = u if side < 0 else -u
-            p = lost.params
-            angle = torch.atan2(-u[0], u[1]).reshape(1)
-            straight = p._replace(pose=p.pose._replace(rotation=angle),
-                                  deformation=p.deformation._replace(b0=torch.zeros_like(p.deformation.b0)))
-            R, c = _frame_of(straight, side)
-            shift = xj - (c[0] + R[0] @ pj)
-            lost.params = straight._replace(pose=straight.pose._replace(
-                translation=straight.pose.translation + shift))
-            lost.pose_filter, lost.prev, lost.coasting = None, None, False
-            self._unexplained = 0
-            return True
-        return False
+        seen = self._seen_joints(lost.id)
+        if not seen:
+            return False
+        j, other = seen[0]  # the part is turned about its first joint with a part that sees its data
+        xj = self._joint_point(j, other)
+        pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
+        side = j.side_a if j.a == lost.id else j.side_b
+        u = points[far].mean(0) - xj
+        if float(u.norm()) < float(hw[i]):
+            return False
+        u = u / u.norm()
+        # the model's +y axis points from the joint end (side) towards the free end
+        u = u if side < 0 else -u
+        p = lost.params
+        angle = torch.atan2(-u[0], u[1]).reshape(1)
+        straight = p._replace(pose=p.pose._replace(rotation=angle),
+                              deformation=p.deformation._replace(b0=torch.zeros_like(p.deformation.b0)))
+        R, c = _frame_of(straight, side)
+        shift = xj - (c[0] + R[0] @ pj)
+        lost.params = straight._replace(pose=straight.pose._replace(translation=straight.pose.translation + shift))
+        lost.pose_filter, lost.prev, lost.coasting = None, None, False
+        self._unexplained = 0
+        return True
 
     # ------------------------------------------------------------------ prediction, gating
     def _pose_noise(self, p: PartParams) -> tuple[Tensor, Tensor]:
         """Measurement variances ``(3,)`` and process spectral densities ``(3,)`` of a part's pose."""
         o = self.options
-        hw = p.shape.a0[0] * p.shape.a1[0]
+        hw = p.half_width()[0]
         hl = p.half_length()[0]
         meas = torch.stack([(o.pose_noise * hw) ** 2, (o.pose_noise * hw) ** 2, (o.pose_noise * hw / hl) ** 2])
         proc = torch.stack([(o.motion_noise * hw) ** 2, (o.motion_noise * hw) ** 2, (o.motion_noise * hw / hl) ** 2])
@@ -670,7 +670,7 @@ class ArticulatedTracker:
             lever2 = (points - p.pose.translation).square().sum(-1)
             # normal-distance variance: shape change (a fraction of the width) + position
             # + lever arm x angle
-            hw = p.shape.a0[0] * p.shape.a1[0]
+            hw = p.half_width()[0]
             # allowance for the shape change the pose filter does not predict (a
             # fraction of the width), plus the predicted pose's uncertainty
             var = (o.gate_width * hw) ** 2 + 0.5 * (P[0, 0] + P[1, 1]) + lever2 * P[2, 2]
@@ -722,7 +722,7 @@ class ArticulatedTracker:
         gap = self._near_gap(points)
         for i, part in enumerate(self.parts):
             p = part.params
-            hw = float(p.shape.a0[0] * p.shape.a1[0])
+            hw = float(p.half_width()[0])
             hl = float(p.half_length()[0])
             # undeformed major-axis coordinate at each datum's nearest point (between samples)
             t_i = torch.remainder(corr.t[i], o.n_samples)
@@ -823,7 +823,7 @@ class ArticulatedTracker:
         p = part.params
         dtype, dev = p.pose.translation.dtype, p.pose.translation.device
         L = p.half_length()
-        hw = p.shape.a0 * p.shape.a1
+        hw = p.half_width()
         ys = torch.stack([-L[0], torch.as_tensor(kink_y, dtype=dtype, device=dev), L[0]])
         axis = torch.stack([torch.zeros_like(ys), ys], -1).unsqueeze(0)  # (1, 3, 2) centreline samples
         g = p.deformation
@@ -905,7 +905,7 @@ class ArticulatedTracker:
         the data that project onto the axis' interior (fleshy parts differ in width)."""
         R, c = _frame_of(p)
         q = (points - c[0]) @ R[0]
-        hl, hw = float(p.half_length()[0]), float(p.shape.a0[0] * p.shape.a1[0])
+        hl, hw = float(p.half_length()[0]), float(p.half_width()[0])
         side = (q[:, 1].abs() < hl - 2.0 * hw) & (q[:, 0].abs() < 2.0 * hw)
         if int(side.sum()) < 8:
             return p
@@ -919,7 +919,7 @@ class ArticulatedTracker:
         (at least a half-width away from it); the end at the kink stays."""
         R, c = _frame_of(p)
         q = (points - c[0]) @ R[0]
-        hl, hw = float(p.half_length()[0]), float(p.shape.a0[0] * p.shape.a1[0])
+        hl, hw = float(p.half_length()[0]), float(p.half_width()[0])
         yk = float(((knot - c[0]) @ R[0])[1])
         band = (q[:, 0].abs() < 1.5 * hw) & (side * (q[:, 1] - yk) > hw)
         if int(band.sum()) < 8:
@@ -973,7 +973,7 @@ class ArticulatedTracker:
         noise, prec, hws = 0.0, torch.zeros(4, 4, dtype=Ra.dtype, device=Ra.device), []
         for n, (pid, R) in enumerate(((j.a, Ra), (j.b, Rb))):
             p = self.part(pid).params
-            hw = float((p.shape.a0 * p.shape.a1)[0])
+            hw = float(p.half_width()[0])
             hws.append(hw)
             axial = o.joint_axial_noise if n_joints.get(pid, 0) >= 2 else o.joint_noise
             noise = noise + link_point_noise(R, o.joint_noise * hw, axial * hw)
@@ -1038,8 +1038,8 @@ class ArticulatedTracker:
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
             j.seen.append(not (pa.coasting or pb.coasting or occluded))
             j.ages.append(min(pa.age, pb.age))
-            hw = float(torch.minimum(pa.params.shape.a0 * pa.params.shape.a1,
-                                     pb.params.shape.a0 * pb.params.shape.a1)[0])
+            hw = float(torch.minimum(pa.params.half_width(),
+                                     pb.params.half_width())[0])
             if not j.established or j.reestimate:
                 prior = None
                 if j.reestimate:

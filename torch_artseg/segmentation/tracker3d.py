@@ -1065,7 +1065,7 @@ class ArticulatedTracker3D:
         # smooth bend) or in between, each with the curvature that reproduces the data's
         # turning; keep the one whose axis passes closest to the centreline
         L = float(p.half_length()[0])
-        w = float(p.shape.a0[0] * p.shape.a1[0])
+        w = float(p.half_width()[0])
         inner = L - min(2.0 * w, 0.5 * L)
         dt, dev = R.dtype, R.device
         ys = torch.linspace(-L, L, 49, dtype=dt, device=dev)
