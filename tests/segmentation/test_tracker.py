@@ -207,6 +207,40 @@ def test_a_coasting_part_stays_joined_to_its_seen_neighbour():
     torch.testing.assert_close(tr.parts[0].params.pose.translation, torch.zeros(1, 2, dtype=d))  # seen part untouched
 
 
+def test_a_joint_corner_spans_the_wider_part():
+    """The data ignored for kinks around a joint reach (kink_window + overlap) half-widths
+    of the part plus the wider of the two half-widths: where a thin link meets a thick one,
+    the thick link's outline turns up to its own half-width from the joint."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def params(y, hw, hl):
+        return PartParams(Pose(torch.tensor([[0.0, y]], dtype=d), torch.zeros(1, dtype=d)),
+                          Shape(one, one * hw, one * hl, None, one * 0.5),
+                          GlobalDeformation(0 * one, 0 * one, -0.35 * hl * one, 0.35 * hl * one), None)
+
+    opts = TrackerOptions()
+    k = opts.thresholds.kink_window + opts.overlap
+    # a thick part (half-width 15) below y = 0 and a thin one (7) above, joined at the origin
+    tr = ArticulatedTracker(options=opts)
+    thick, thin = Part(1, None, 0, params(-40.0, 15.0, 40.0)), Part(2, None, 0, params(40.0, 7.0, 40.0))
+    tr.parts = [thick, thin]
+    tr.joints = [Joint(1, 1, 2, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))]
+    r = torch.linspace(0.0, 60.0, 601, dtype=d)
+    pts = torch.stack([torch.zeros_like(r), r], -1)  # data at distance r from the joint
+    for part, reach in ((thin, k * 7.0 + 15.0), (thick, k * 15.0 + 15.0)):
+        corner = tr._joint_corners(part, pts)
+        assert bool(corner[r < reach - 1e-9].all()) and not bool(corner[r > reach + 1e-9].any())
+    # equal widths: (kink_window + overlap + 1) half-widths; no joint: nothing is ignored
+    tr.parts = [Part(1, None, 0, params(-40.0, 7.0, 40.0)), Part(2, None, 0, params(40.0, 7.0, 40.0))]
+    corner = tr._joint_corners(tr.parts[0], pts)
+    assert not bool(corner[r > (k + 1.0) * 7.0 + 1e-9].any()) and bool(corner[r < (k + 1.0) * 7.0 - 1e-9].all())
+    tr.joints = []
+    assert not bool(tr._joint_corners(tr.parts[0], pts).any())
+
+
 def test_settling_frames_weigh_less_in_a_joint():
     """The first frames of a part after its split are poorer joint evidence: their noise is
     joint_settle_scale times larger (variance factor its square), then back to 1."""

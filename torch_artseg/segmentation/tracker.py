@@ -738,14 +738,7 @@ class ArticulatedTracker:
             wi = weights[i].clone()
             if gap is not None:
                 wi = wi.masked_fill(gap(o.thresholds.kink_window * hw), 0.0)
-            reach = (o.thresholds.kink_window + o.overlap + 1.0) * hw
-            for j in self.joints:
-                if part.id in (j.a, j.b):
-                    # both parts' copies of the joint: before the joint is established
-                    # they may disagree (a part sliding along its axis carries its copy)
-                    for pid in (j.a, j.b):
-                        xj = self._joint_point(j, pid)
-                        wi = wi.masked_fill((points - xj).norm(dim=-1) < reach, 0.0)
+            wi = wi.masked_fill(self._joint_corners(part, points), 0.0)
             prof = kink_profile(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
             turning, ky = strongest_kink(prof, my)
@@ -776,6 +769,29 @@ class ArticulatedTracker:
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    def _joint_corners(self, part: Part, points: Tensor) -> Tensor:
+        """``(N,)`` bool: the data around the joints of ``part``, whose corners are not new kinks.
+
+        A datum is in a joint's corner when it lies within ``(kink_window + overlap) * hw +
+        max(hw, hw_other)`` of either part's copy of the joint (``hw``: this part's
+        half-width; ``hw_other``: the joint's other part's). The corner spans the wider
+        part's cross-section: a thin link meets a thick neighbour's outline up to the
+        neighbour's half-width from the joint (the turning window and the overlap add this
+        part's own scale). Both copies count: before the joint is established they may
+        disagree (a part sliding along its axis carries its copy).
+        """
+        o = self.options
+        hw = float(part.params.half_width()[0])
+        out = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        for j in self.joints:
+            if part.id not in (j.a, j.b):
+                continue
+            other = float(self.part(j.b if j.a == part.id else j.a).params.half_width()[0])
+            reach = (o.thresholds.kink_window + o.overlap) * hw + max(hw, other)
+            for pid in (j.a, j.b):
+                out |= (points - self._joint_point(j, pid)).norm(dim=-1) < reach
+        return out
 
     def _kink_near(self, kinks: tuple, report: CriteriaReport, y: float, dist: float) -> bool:
         """Whether a frame's kink profile ``kinks`` (of :func:`kink_profile`, with that
