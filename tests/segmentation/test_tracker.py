@@ -98,6 +98,15 @@ def test_measure_free_end_moves_a_new_part_end_to_its_data():
     # too few data on the free side: unchanged
     same = ArticulatedTracker._measure_free_end(child, pts[pts[:, 1] > 30], -1, torch.tensor([0.0, 60.0], dtype=d))
     assert same is child
+    # an end within a half-width (8) of where its data end is kept; beyond it, moved
+    for end, moved in ((-54.0, False), (-50.0, True), (-66.0, False), (-70.0, True)):
+        near = PartParams(Pose(torch.tensor([[0.0, 0.5 * (end + 60.0)]], dtype=d), torch.zeros(1, dtype=d)),
+                          Shape(one, 8.0 * one, 0.5 * (60.0 - end) * one, None, 0.5 * one),
+                          GlobalDeformation(0 * one, 0 * one, -14.0 * one, 14.0 * one), None)
+        out = ArticulatedTracker._measure_free_end(near, pts, -1, torch.tensor([0.0, 60.0], dtype=d))
+        assert (out is not near) == moved, end
+        if moved:
+            assert float(out.half_length()[0]) == pytest.approx(60.0, abs=1e-6)
 
 
 def test_robust_joint_ignores_a_bad_frame_and_unseen_frames():

@@ -63,7 +63,10 @@ class TrackerOptions:
     on one synthetic chain but also the real second split of short-linked fingers);
     kink_frames: 2 (default) requires the kink in the previous frame too, within 1.5
     half-widths of where it is now (1: a single frame suffices); measure_free_ends: at a
-    split, move each new part's free end to where its data end (default False);
+    split, move each new part's free end to where its data end when it is more than a
+    half-width off them (default True; False: the new part keeps the parent's end, which a
+    parent over links of unequal width may place far beyond the data, so that the thin
+    child reaches into its neighbour and splits again);
     baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
     baseline error (:meth:`Part.baseline`). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
@@ -110,7 +113,7 @@ class TrackerOptions:
     kink_frames: int = 2
     kink_both_sides: bool = True
     joint_clearance: float | None = None
-    measure_free_ends: bool = False
+    measure_free_ends: bool = True
     baseline_frames: int = 3
     max_parts: int = 6
     rounds: int = 1
@@ -929,10 +932,13 @@ class ArticulatedTracker:
         return p._replace(shape=p.shape._replace(a1=(w / p.shape.a0[0]).reshape(1)))
 
     @staticmethod
-    def _measure_free_end(p: PartParams, points: Tensor, side: int, knot: Tensor) -> PartParams:
+    def _measure_free_end(p: PartParams, points: Tensor, side: int, knot: Tensor, *,
+                          tolerance: float = 1.0) -> PartParams:
         """Move a new part's free end (model ``y`` of sign ``side``) to where its data end:
         the farthest datum along its axis within its width band, on its side of the kink
-        (at least a half-width away from it); the end at the kink stays."""
+        (at least a half-width away from it); the end at the kink stays. An end within
+        ``tolerance`` half-widths of where its data end is kept as it is (the parent's
+        fit placed it well; only a clear overshoot or shortfall is corrected)."""
         R, c = _frame_of(p)
         q = (points - c[0]) @ R[0]
         hl, hw = float(p.half_length()[0]), float(p.half_width()[0])
@@ -941,6 +947,8 @@ class ArticulatedTracker:
         if int(band.sum()) < 8:
             return p
         y_free = float((side * q[band, 1]).max()) * side
+        if abs(y_free - side * hl) <= tolerance * hw:
+            return p
         y_fixed = -side * hl
         half = 0.5 * abs(y_free - y_fixed)
         if half < 2.0 * hw:
