@@ -213,6 +213,18 @@ class Joint:
     def established(self) -> bool:
         return self.established_frame is not None
 
+    def other(self, pid: int) -> int:
+        """The id of the joint's part that is not ``pid`` (one of its two parts)."""
+        return self.b if pid == self.a else self.a
+
+    def side_of(self, pid: int) -> int:
+        """Which end zone of part ``pid`` holds the joint (+1 relocation, -1 fixed)."""
+        return self.side_a if pid == self.a else self.side_b
+
+    def point_in(self, pid: int) -> Tensor:
+        """``(d,)`` the joint in part ``pid``'s end-zone frame."""
+        return self.p_a if pid == self.a else self.p_b
+
 
 class SplitEvent(NamedTuple):
     """A split: at ``frame`` part ``part`` was replaced by ``into = (a, b)``."""
@@ -454,7 +466,7 @@ class ArticulatedTracker:
         out = []
         for j in self.joints:
             if pid in (j.a, j.b):
-                other = j.b if pid == j.a else j.a
+                other = j.other(pid)
                 if not self.part(other).coasting:
                     out.append((j, other))
         return out
@@ -604,8 +616,8 @@ class ArticulatedTracker:
             return False
         j, other = seen[0]  # the part is turned about its first joint with a part that sees its data
         xj = self._joint_point(j, other)
-        pj = j.p_a if j.a == lost.id else j.p_b  # the joint in the lost part's end-zone frame
-        side = j.side_a if j.a == lost.id else j.side_b
+        pj = j.point_in(lost.id)  # the joint in the lost part's end-zone frame
+        side = j.side_of(lost.id)
         u = points[far].mean(0) - xj
         if float(u.norm()) < float(hw[i]):
             return False
@@ -790,7 +802,7 @@ class ArticulatedTracker:
         for j in self.joints:
             if part.id not in (j.a, j.b):
                 continue
-            other = float(self.part(j.b if j.a == part.id else j.a).params.half_width()[0])
+            other = float(self.part(j.other(part.id)).params.half_width()[0])
             reach = (o.thresholds.kink_window + o.overlap) * hw + max(hw, other)
             for pid in (j.a, j.b):
                 out |= (points - self._joint_point(j, pid)).norm(dim=-1) < reach
@@ -875,7 +887,7 @@ class ArticulatedTracker:
         # the free end of each new part where its data end (the parent's length along a
         # bent or offset chain need not split into the two links' lengths)
         if o.measure_free_ends:
-            ends = {(j.side_a if j.a == part.id else j.side_b) for j in self.joints if part.id in (j.a, j.b)}
+            ends = {j.side_of(part.id) for j in self.joints if part.id in (j.a, j.b)}
             children = [children[0] if -1 in ends else self._measure_free_end(children[0], points, -1, knot),
                         children[1] if 1 in ends else self._measure_free_end(children[1], points, 1, knot)]
         ida, idb = self._next_part, self._next_part + 1
@@ -972,9 +984,9 @@ class ArticulatedTracker:
 
     def _joint_point(self, j: Joint, pid: int) -> Tensor:
         """World position of joint ``j`` as carried by part ``pid``."""
-        side = j.side_a if pid == j.a else j.side_b
+        side = j.side_of(pid)
         R, c = _frame_of(self.part(pid).params, side)
-        return c[0] + R[0] @ (j.p_a if pid == j.a else j.p_b)
+        return c[0] + R[0] @ j.point_in(pid)
 
     def joint_position(self, j: Joint) -> Tensor:
         """World position ``(d,)``: midpoint of the joint's point on each part."""
