@@ -339,3 +339,47 @@ def test_a_lost_part_is_reacquired(reacquire, arm_contours):
     links = {k for _, _, k in match}
     ok = len(links) == 2 and all(d < 10.0 and dang < 15.0 for d, dang, _ in match)
     assert ok == reacquire, match
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3])
+def test_a_kink_must_persist_for_kink_frames(frames):
+    """A kink counts once it was seen in ``kink_frames`` consecutive monitored frames at the
+    same place (within 1.5 half-widths along the axis); a frame without it, or one with it
+    elsewhere, starts the count again."""
+    import math
+
+    from torch_artseg.segmentation.criteria import evaluate_split
+    from torch_artseg.segmentation.tracker import Part
+
+    d = torch.float64
+    hw = 8.0
+    my = torch.linspace(-60.0, 60.0, 121, dtype=d)
+
+    def frame(at):  # a profile with one 20-degree kink at model y = at (None: no kink)
+        prof = torch.full_like(my, math.radians(2.0))
+        if at is not None:
+            prof[(my - at).abs() <= 1.0] = math.radians(20.0)
+        turning = float(prof.max())
+        rep = evaluate_split(rms=1.0, baseline=0.5, theta_history=[0.0, 0.1, 0.2, 0.3], half_width=hw,
+                             turning=turning, kink_y=float(at) if at is not None else float("nan"))
+        return prof, rep
+
+    tr = ArticulatedTracker(options=TrackerOptions(kink_frames=frames))
+    part = Part(1, None, 0, None)
+    seen = []
+    for i, at in enumerate([10.0, 12.0, 9.0, 30.0, 31.0, None, 30.0, 30.0, 30.0]):
+        prof, rep = frame(at)
+        seen.append(tr._kink_persists(part, prof, my, rep, hw))
+        assert len(part.kinks) == min(i + 1, max(frames - 1, 1))  # only what is looked back at
+    # runs of the same kink: frames 0-2 at y ~ 10 (within 1.5 hw = 12), 3-4 at y ~ 30, then
+    # a frame without kink, then 6-8 at y = 30
+    expect = {1: [True] * 9,  # nothing to look back at (the frame's own kink decides)
+              2: [False, True, True, False, True, False, False, True, True],
+              3: [False, False, True, False, False, False, False, False, True]}[frames]
+    assert seen == expect
+
+
+def test_kink_frames_must_be_a_positive_integer():
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="kink_frames"):
+            TrackerOptions(kink_frames=bad)

@@ -61,8 +61,9 @@ class TrackerOptions:
     joint_clearance: no split at a kink within this many half-widths (along the axis) of
     one of the part's joints (None, the default: no such rule; 3.5 stopped a spurious split
     on one synthetic chain but also the real second split of short-linked fingers);
-    kink_frames: 2 (default) requires the kink in the previous frame too, within 1.5
-    half-widths of where it is now (1: a single frame suffices); measure_free_ends: at a
+    kink_frames: a kink must have been seen in this many consecutive monitored frames,
+    each time within 1.5 half-widths (along the axis) of where it is now (default 2: the
+    previous frame too; 1: a single frame suffices; an integer >= 1); measure_free_ends: at a
     split, move each new part's free end to where its data end when it is more than a
     half-width off them (default True; False: the new part keeps the parent's end, which a
     parent over links of unequal width may place far beyond the data, so that the thin
@@ -146,6 +147,10 @@ class TrackerOptions:
     reacquire_fraction: float | None = 0.2
     reacquire_frames: int = 2
 
+    def __post_init__(self) -> None:
+        if isinstance(self.kink_frames, bool) or not isinstance(self.kink_frames, int) or self.kink_frames < 1:
+            raise ValueError(f"kink_frames: expected an integer >= 1, got {self.kink_frames!r}")
+
 
 @dataclass
 class Part:
@@ -159,7 +164,9 @@ class Part:
     rms_history: list = field(default_factory=list)
     theta_history: list = field(default_factory=list)
     report: CriteriaReport | None = None
-    kinks: tuple | None = None  # the last frame's kink profile: (strengths (N,), model y (N,))
+    # the kink profiles of the last monitored frames, oldest first: (strengths (N,), model y
+    # (N,), that frame's report), as many as ``kink_frames`` persistence looks back at
+    kinks: list = field(default_factory=list)
     pose_filter: GaussianState | None = None  # over [x, y, angle, vx, vy, vangle]
     support: list = field(default_factory=list)  # data weight each frame
     coasting: bool = False
@@ -757,7 +764,6 @@ class ArticulatedTracker:
             prof = kink_profile(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
             turning, ky = strongest_kink(prof, my)
-            prev_kinks, part.kinks = part.kinks, (prof, my)
             # criterion 1 looks at the error of fit where the kink is as well: on a long
             # part a kink raises the residuals of a few data, hardly the whole part's rms
             rms = part.rms_history[-1]
@@ -768,17 +774,13 @@ class ArticulatedTracker:
             rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
                                  thresholds=o.thresholds)
-            prev, part.report = part.report, rep
+            part.report = rep
+            persistent = self._kink_persists(part, prof, my, rep, hw)
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
                 continue
             if (rep.split and o.joint_clearance is not None
                     and self._near_joint(part, rep.kink_y, o.joint_clearance * hw)):
                 continue  # taken for the known joint's corner
-            # a joint's kink persists: the previous frame saw a kink at the same place (a
-            # single frame's kink on a thin part can be contour noise). Every kink of that
-            # frame counts, not only its strongest: a part over two joints sees both turn
-            persistent = o.kink_frames <= 1 or (prev is not None and prev_kinks is not None
-                                                and self._kink_near(prev_kinks, prev, rep.kink_y, 1.5 * hw))
             if rep.split and persistent and (best is None or rep.turning > best[1].turning):
                 best = (i, rep)
         if best is None:
@@ -807,6 +809,20 @@ class ArticulatedTracker:
             for pid in (j.a, j.b):
                 out |= (points - self._joint_point(j, pid)).norm(dim=-1) < reach
         return out
+
+    def _kink_persists(self, part: Part, profile: Tensor, model_y: Tensor, report: CriteriaReport,
+                       half_width: float) -> bool:
+        """Record this frame's kink profile of ``part`` (``(N,)`` strengths and model y, with
+        its ``report``) and say whether its kink persists: each of the ``kink_frames - 1``
+        monitored frames before saw a kink (criterion 3) within 1.5 half-widths of
+        ``report.kink_y`` (a single frame's kink on a thin part can be contour noise). Every
+        kink of those frames counts, not only the strongest: a part over two joints sees
+        both turn."""
+        back = self.options.kink_frames - 1
+        earlier = part.kinks[-back:] if back else []
+        part.kinks = (part.kinks + [(profile, model_y, report)])[-max(back, 1):]
+        return len(earlier) == back and all(
+            self._kink_near((k, y), r, report.kink_y, 1.5 * half_width) for k, y, r in earlier)
 
     def _kink_near(self, kinks: tuple, report: CriteriaReport, y: float, dist: float) -> bool:
         """Whether a frame's kink profile ``kinks`` (of :func:`kink_profile`, with that
