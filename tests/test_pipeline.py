@@ -23,6 +23,7 @@ from torch_artseg.pipeline import (
     auto_spacing,
     compare_to_ground_truth,
     plot_run,
+    process_reader_available,
     run_sequence,
     write_synthetic_frames,
 )
@@ -228,6 +229,8 @@ def test_bad_arguments(seq, tmp_path):
         run_sequence(seq.frames[:2], tmp_path / "d", masks=[seq.labels[0] > 0])
     with pytest.raises(InputError, match="no frames"):
         run_sequence(seq.frames[:0], tmp_path / "e")
+    with pytest.raises(ValueError, match="reader"):
+        run_sequence(seq.frames[:2], tmp_path / "f", reader="pool")
 
 
 def test_auto_spacing():
@@ -452,3 +455,64 @@ def test_prefetch_loads_in_order_ahead_and_raises_at_its_frame():
         pre.close()
     assert calls == sorted(calls) and calls[:5] == [0, 1, 2, 3, 4]
     assert len(calls) <= 6
+
+
+needs_fork = pytest.mark.skipif(not process_reader_available(), reason="no 'fork' start method here")
+
+
+@needs_fork
+def test_process_and_thread_readers_give_the_same_results(seq, tmp_path):
+    """Separating the frames in a reader process or a thread changes nothing in the outputs."""
+    outs = {}
+    for mode in ("process", "thread"):
+        run_sequence(seq.frames, tmp_path / mode, options=FAST, spacing=5.0, reader=mode)
+        outs[mode] = tmp_path / mode
+    for name in ("parts.csv", "joints.csv"):
+        assert (outs["process"] / name).read_bytes() == (outs["thread"] / name).read_bytes()
+    for t in range(T):
+        a = read_label(outs["process"] / "labels" / f"{t:04d}.png")
+        assert np.array_equal(a, read_label(outs["thread"] / "labels" / f"{t:04d}.png"))
+
+
+@needs_fork
+def test_process_reader_keeps_earlier_outputs_when_a_frame_fails(seq, tmp_path):
+    """An error in the reader process (a blank frame: no object) reaches the caller at its
+    frame as the same InputError, after the earlier frames' outputs are written."""
+    frames = seq.frames[:5].copy()
+    frames[3] = 90
+    with pytest.raises(InputError, match=r"no object found in frame 3\b"):
+        run_sequence(frames, tmp_path / "out", options=FAST, spacing=5.0, reader="process")
+    assert sorted(p.name for p in (tmp_path / "out" / "labels").iterdir()) == ["0000.png", "0001.png", "0002.png"]
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["frames"] == 3 and s["complete"] is False
+
+
+def _twice(t):
+    if t == 3:
+        raise InputError("frame 3: unreadable")
+    return 2 * t
+
+
+@needs_fork
+def test_process_prefetch_loads_in_order_and_raises_at_its_frame():
+    """The reader process returns frame after frame, in order; the error of frame t is
+    raised when frame t is asked for, after the earlier ones, and the next still come."""
+    from torch_artseg.pipeline import _ProcessPrefetch
+
+    state = []
+
+    def load(t):  # runs in the child: it keeps its own state, frame after frame
+        state.append(t)
+        return _twice(t), list(state)
+
+    pre = _ProcessPrefetch(load, 6, depth=2)
+    try:
+        got = [pre.get(t) for t in range(3)]
+        assert [g[0] for g in got] == [0, 2, 4]
+        assert got[2][1] == [0, 1, 2]  # one worker, in order
+        with pytest.raises(InputError, match="frame 3"):
+            pre.get(3)
+        assert pre.get(4)[0] == 8
+    finally:
+        pre.close()
+    assert state == []  # the parent's copy is untouched

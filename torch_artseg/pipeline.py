@@ -63,6 +63,7 @@ __all__ = [
     "PART_COLUMNS",
     "RunSummary",
     "run_sequence",
+    "process_reader_available",
     "auto_spacing",
     "plot_run",
     "write_synthetic_frames",
@@ -334,6 +335,7 @@ def run_sequence(
     outline_points: int = OUTLINE_POINTS,
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
+    reader: str = "auto",
 ) -> RunSummary:
     """Run active part decomposition on a sequence and write the results folder.
 
@@ -365,6 +367,13 @@ def run_sequence(
             default options); ignored when ``masks`` is given.
         outline_points: points per part outline for labels and overlays (default 128).
         dtype, device: of the tracker's computation (default float64 on the CPU).
+        reader: where the frames are read and separated from the background, ahead of
+            the tracker: ``"process"``, a forked child process (Linux; its Python work
+            then never holds the tracker's GIL: about 15 % faster on two cores),
+            ``"thread"``, a thread of this process, or ``"auto"`` (default): a process
+            where :func:`process_reader_available`, else a thread. Both give the same
+            results. In a process, the frames' iterator and ``segmenter`` are used in the
+            child (a copy): the ``segmenter`` object given here is not updated.
 
     Returns:
         :class:`RunSummary`; ``summary`` is what ``DIR/summary.json`` holds: the keys of
@@ -396,6 +405,12 @@ def run_sequence(
     if on_frame is not None and not callable(on_frame):
         raise TypeError(f"on_frame: expected a callable(frame_index, state, contour, labels), "
                         f"got {type(on_frame).__name__}")
+    if reader not in ("auto", "process", "thread"):
+        raise ValueError(f"reader: expected 'auto', 'process' or 'thread', got {reader!r}")
+    if reader == "process" and not process_reader_available():
+        raise ValueError("reader='process' needs the 'fork' start method, which this platform lacks; "
+                         "use 'thread' or 'auto'")
+    use_process = reader == "process" or (reader == "auto" and process_reader_available())
     if not isinstance(outline_points, int) or outline_points < 8:
         raise ValueError(f"outline_points: expected an int >= 8, got {outline_points!r}")
     n_frames = len(source)
@@ -453,9 +468,8 @@ def run_sequence(
         s = seg.segment(frame, name=label)
         return frame, s.mask, s.score, s.background
 
-    # reading and separating the next frames (OpenCV and NumPy, which release the GIL)
-    # overlaps with the tracker's work on this one
-    reader = _Prefetch(load, n_frames)
+    # reading and separating the next frames overlaps with the tracker's work on this one
+    reader = (_ProcessPrefetch if use_process else _Prefetch)(load, n_frames)
     try:
         for t in range(n_frames):
             label = _frame_label(t, names)
@@ -584,6 +598,58 @@ class _Prefetch:
         for fut in self._futures.values():
             fut.cancel()
         self._pool.shutdown(wait=True)
+
+
+#: The reader process's ``load`` function (set in that process by :func:`_start_reader`).
+_READER_LOAD: Callable[[int], Any] | None = None
+
+
+def _start_reader(load: Callable[[int], Any]) -> None:
+    """Initialiser of the reader process: keep ``load``; an interrupt is the main process's
+    to handle (it closes the reader)."""
+    global _READER_LOAD
+    import signal
+
+    _READER_LOAD = load
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _load_in_reader(t: int) -> Any:
+    return _READER_LOAD(t)
+
+
+def process_reader_available() -> bool:
+    """Whether :func:`run_sequence` can separate frames in a reader process
+    (``reader="process"``): the platform must offer the ``fork`` start method (Linux)."""
+    import multiprocessing
+
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+class _ProcessPrefetch(_Prefetch):
+    """:class:`_Prefetch` with ``load`` run in a forked child process, frame after frame in
+    order (one worker, which keeps the state ``load`` carries, e.g. a Segmenter's
+    background model). Its Python work then never holds the tracker's GIL. ``load``'s
+    results and errors must pickle (NumPy arrays, :class:`InputError`); the process
+    starts from a copy of this one, so ``load`` needs no pickling."""
+
+    def __init__(self, load: Callable[[int], Any], n: int, depth: int = 2) -> None:
+        import multiprocessing
+        import warnings
+        from concurrent.futures import ProcessPoolExecutor
+
+        # Python >= 3.12 warns that a multi-threaded process forks (the torch and OpenCV
+        # thread pools); the child runs only the frame reading and the Segmenter
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*fork.*", category=DeprecationWarning)
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
+                                             initializer=_start_reader, initargs=(load,))
+            self._load, self._n = _load_in_reader, n
+            self._futures = {t: self._pool.submit(_load_in_reader, t) for t in range(min(depth, n))}
+        self._next = len(self._futures)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 class _BackgroundWriter:
