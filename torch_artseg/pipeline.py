@@ -464,9 +464,13 @@ def run_sequence(
                 raise InputError(f"mask of frame {label} has shape {mask.shape}; expected ({h}, {w})")
             if not mask.any():
                 raise InputError(f"no object in frame {label}: its mask is empty")
-            return frame, mask, None, None
+            return frame, mask, None, None, None
         s = seg.segment(frame, name=label)
-        return frame, s.mask, s.score, s.background
+        try:  # the outline of the silhouette as it is, used unless the occluder test cuts it
+            outline = _outline(s.mask, s.score, spacing)
+        except ValueError:  # an outline that cannot be drawn is reported on the main thread
+            outline = None
+        return frame, s.mask, s.score, s.background, outline
 
     # reading and separating the next frames overlaps with the tracker's work on this one
     reader = (_ProcessPrefetch if use_process else _Prefetch)(load, n_frames)
@@ -474,7 +478,8 @@ def run_sequence(
         for t in range(n_frames):
             label = _frame_label(t, names)
             try:
-                frame, mask, score, background = reader.get(t)
+                frame, mask, score, background, outline = reader.get(t)
+                raw = mask
                 # 1. silhouette
                 if masks is not None:
                     visible = mask
@@ -484,14 +489,10 @@ def run_sequence(
                     # them out, fit the largest remaining piece and label all visible pieces
                     occ = occlusion.step(frame, mask, background=background)
                     mask, visible, merged = occ.mask, occ.visible, occ.occluded
-                # 2. contour
-                if spacing is None:
-                    pts = extract_contour(mask, score=score, spacing=1.0)
-                    used_spacing = auto_spacing(_perimeter(pts))
-                    if used_spacing != 1.0:
-                        pts = resample_contour(pts, used_spacing)
-                else:
-                    pts = extract_contour(mask, score=score, spacing=float(spacing))
+                # 2. contour (drawn by the reader already when the silhouette is unchanged)
+                if outline is None or not (mask is raw or np.array_equal(mask, raw)):
+                    outline = _outline(mask, score, spacing)
+                pts, used_spacing = outline
                 if merged and occ.foreign.any():
                     # an occluder may cut the object in pieces: every visible piece's outline
                     # is data; along the cut the outline follows the occluder's edge, not
@@ -562,6 +563,18 @@ def run_sequence(
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def _outline(mask: np.ndarray, score: np.ndarray | None, spacing: float | None) -> tuple[np.ndarray, float]:
+    """The silhouette's contour ``(N, 2)`` and its spacing in px: ``spacing``, or with
+    None :func:`auto_spacing` of its perimeter."""
+    if spacing is None:
+        pts = extract_contour(mask, score=score, spacing=1.0)
+        used = auto_spacing(_perimeter(pts))
+        if used != 1.0:
+            pts = resample_contour(pts, used)
+        return pts, used
+    return extract_contour(mask, score=score, spacing=float(spacing)), float(spacing)
 
 
 def _write_outputs(writer: ResultsWriter, t: int, labels: np.ndarray, overlay: np.ndarray,
