@@ -369,7 +369,7 @@ def run_sequence(
         dtype, device: of the tracker's computation (default float64 on the CPU).
         reader: where the frames are read and separated from the background, ahead of
             the tracker: ``"process"``, a forked child process (Linux; its Python work
-            then never holds the tracker's GIL: about 15 % faster on two cores),
+            then never holds the tracker's GIL: about 10 % faster on two cores),
             ``"thread"``, a thread of this process, or ``"auto"`` (default): a process
             where :func:`process_reader_available`, else a thread. Both give the same
             results. In a process, the frames' iterator and ``segmenter`` are used in the
@@ -633,10 +633,12 @@ def _load_in_reader(t: int) -> Any:
 
 def process_reader_available() -> bool:
     """Whether :func:`run_sequence` can separate frames in a reader process
-    (``reader="process"``): the platform must offer the ``fork`` start method (Linux)."""
+    (``reader="process"``): on Linux, which offers the ``fork`` start method (macOS has
+    it too, but forking a process with threads is not safe there)."""
     import multiprocessing
+    import sys
 
-    return "fork" in multiprocessing.get_all_start_methods()
+    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
 
 
 class _ProcessPrefetch(_Prefetch):
