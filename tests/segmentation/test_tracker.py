@@ -320,10 +320,12 @@ def arm_contours():
     return seq, pts
 
 
+@pytest.mark.parametrize("occluded", [False, True])
 @pytest.mark.parametrize("reacquire", [True, False])
-def test_a_lost_part_is_reacquired(reacquire, arm_contours):
+def test_a_lost_part_is_reacquired(reacquire, occluded, arm_contours):
     # a part whose data slid onto its neighbour (as behind an occluder) is turned about its
-    # joint back onto the contour that no part explains; without that it stays lost
+    # joint back onto the contour that no part explains; without that it stays lost. Also
+    # in frames the caller knows to be occluded (what the occluder leaves of a link)
     seq, pts = arm_contours
     opts = TrackerOptions() if reacquire else TrackerOptions(reacquire_fraction=None)
     tr = ArticulatedTracker(options=opts)
@@ -334,7 +336,7 @@ def test_a_lost_part_is_reacquired(reacquire, arm_contours):
     b.params = b.params._replace(pose=a.params.pose)  # lost: on top of the other part
     b.pose_filter = None
     for t in range(40, 48):
-        st = tr.step(pts[t])
+        st = tr.step(pts[t], occluded=occluded)
     match = _link_match(seq, 47, st.params)
     links = {k for _, _, k in match}
     ok = len(links) == 2 and all(d < 10.0 and dang < 15.0 for d, dang, _ in match)

@@ -103,10 +103,11 @@ class TrackerOptions:
     coasts on its prediction; pin_coasting: such a part stays joined to its neighbours
     that see their data (default True). reacquire_fraction / reacquire_frames: when at
     least this fraction of the contour (default 0.2) lies farther than a half-width from
-    every part's outline for this many frames in a row (default 2), outside frames known
-    to be occluded, the part with the least support relative to its usual one is turned
-    about its joint onto those data (None: never; a part that slid onto its neighbour
-    behind an occluder is otherwise not found again).
+    every part's outline for this many frames in a row (default 2), the part with the
+    least support relative to its usual one is turned about its joint onto those data
+    (None: never; a part that slid onto its neighbour behind an occluder is otherwise not
+    found again). Also in frames known to be occluded, whose contour should leave out the
+    occluder's edges (the pipeline cuts them out).
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -572,7 +573,9 @@ class ArticulatedTracker:
             occluded = not allow_split
         # the data's nearest points on every part's outline: read by re-acquisition and the monitor
         match = self._outline_match(points, model) if allow_split or not occluded else None
-        moved = not occluded and self._reacquire(points, weights, match)
+        # re-acquisition runs in occluded frames too: what the occluder leaves of a link is
+        # often all there is to turn its part back onto before the occluder has passed
+        moved = match is not None and self._reacquire(points, weights, match)
         split = self._monitor(points, model, weights, t, match) if allow_split and not moved else None
         if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
