@@ -516,3 +516,18 @@ def test_process_prefetch_loads_in_order_and_raises_at_its_frame():
     finally:
         pre.close()
     assert state == []  # the parent's copy is untouched
+
+
+
+@needs_fork
+def test_no_reader_process_inside_a_daemonic_process(seq, tmp_path, monkeypatch):
+    """A daemonic process (a multiprocessing.Pool worker) may not have children: there the
+    automatic choice is the thread, and asking for a process is a clear error."""
+    import multiprocessing
+
+    monkeypatch.setitem(multiprocessing.current_process()._config, "daemon", True)
+    assert not process_reader_available()
+    with pytest.raises(ValueError, match="reader='process'"):
+        run_sequence(seq.frames[:2], tmp_path / "a", reader="process")
+    run_sequence(seq.frames[:2], tmp_path / "b", options=FAST, spacing=5.0)  # auto: the thread
+    assert sorted(p.name for p in (tmp_path / "b" / "labels").iterdir()) == ["0000.png", "0001.png"]

@@ -373,7 +373,9 @@ def run_sequence(
             ``"thread"``, a thread of this process, or ``"auto"`` (default): a process
             where :func:`process_reader_available`, else a thread. Both give the same
             results. In a process, the frames' iterator and ``segmenter`` are used in the
-            child (a copy): the ``segmenter`` object given here is not updated.
+            child (a copy): the ``segmenter`` object given here is not updated, and a
+            custom one should not run torch there (a forked child's torch thread pool can
+            hang): use ``"thread"`` for such a one.
 
     Returns:
         :class:`RunSummary`; ``summary`` is what ``DIR/summary.json`` holds: the keys of
@@ -408,8 +410,8 @@ def run_sequence(
     if reader not in ("auto", "process", "thread"):
         raise ValueError(f"reader: expected 'auto', 'process' or 'thread', got {reader!r}")
     if reader == "process" and not process_reader_available():
-        raise ValueError("reader='process' needs the 'fork' start method, which this platform lacks; "
-                         "use 'thread' or 'auto'")
+        raise ValueError("reader='process' needs the 'fork' start method (Linux) and a process that may "
+                         "have children (not a daemonic one); use 'thread' or 'auto'")
     use_process = reader == "process" or (reader == "auto" and process_reader_available())
     if not isinstance(outline_points, int) or outline_points < 8:
         raise ValueError(f"outline_points: expected an int >= 8, got {outline_points!r}")
@@ -634,11 +636,13 @@ def _load_in_reader(t: int) -> Any:
 def process_reader_available() -> bool:
     """Whether :func:`run_sequence` can separate frames in a reader process
     (``reader="process"``): on Linux, which offers the ``fork`` start method (macOS has
-    it too, but forking a process with threads is not safe there)."""
+    it too, but forking a process with threads is not safe there), and not inside a
+    daemonic process (e.g. a ``multiprocessing.Pool`` worker), which may not have children."""
     import multiprocessing
     import sys
 
-    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+    return (sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)
 
 
 class _ProcessPrefetch(_Prefetch):
