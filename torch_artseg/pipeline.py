@@ -409,10 +409,10 @@ def run_sequence(
                         f"got {type(on_frame).__name__}")
     if reader not in ("auto", "process", "thread"):
         raise ValueError(f"reader: expected 'auto', 'process' or 'thread', got {reader!r}")
-    if reader == "process" and not process_reader_available():
+    use_process = reader != "thread" and process_reader_available()
+    if reader == "process" and not use_process:
         raise ValueError("reader='process' needs the 'fork' start method (Linux) and a process that may "
                          "have children (not a daemonic one); use 'thread' or 'auto'")
-    use_process = reader == "process" or (reader == "auto" and process_reader_available())
     if not isinstance(outline_points, int) or outline_points < 8:
         raise ValueError(f"outline_points: expected an int >= 8, got {outline_points!r}")
     n_frames = len(source)
@@ -593,12 +593,19 @@ class _Prefetch:
     ``depth`` frames ahead of :meth:`get`; an error of ``load(t)`` is raised by ``get(t)``."""
 
     def __init__(self, load: Callable[[int], Any], n: int, depth: int = 2) -> None:
+        self._pool, self._task = self._start(load)
+        self._n = n
+        self._futures = {t: self._submit(t) for t in range(min(depth, n))}
+        self._next = len(self._futures)
+
+    def _start(self, load: Callable[[int], Any]) -> tuple[Any, Callable[[int], Any]]:
+        """The executor (one worker) and the task it runs for each frame index."""
         from concurrent.futures import ThreadPoolExecutor
 
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="artseg-reader")
-        self._load, self._n = load, n
-        self._futures = {t: self._pool.submit(load, t) for t in range(min(depth, n))}
-        self._next = len(self._futures)
+        return ThreadPoolExecutor(max_workers=1, thread_name_prefix="artseg-reader"), load
+
+    def _submit(self, t: int) -> Any:
+        return self._pool.submit(self._task, t)
 
     def get(self, t: int) -> Any:
         fut = self._futures.pop(t)
@@ -606,7 +613,7 @@ class _Prefetch:
             return fut.result()
         finally:
             if self._next < self._n:
-                self._futures[self._next] = self._pool.submit(self._load, self._next)
+                self._futures[self._next] = self._submit(self._next)
                 self._next += 1
 
     def close(self) -> None:
@@ -652,23 +659,23 @@ class _ProcessPrefetch(_Prefetch):
     results and errors must pickle (NumPy arrays, :class:`InputError`); the process
     starts from a copy of this one, so ``load`` needs no pickling."""
 
-    def __init__(self, load: Callable[[int], Any], n: int, depth: int = 2) -> None:
+    def _start(self, load: Callable[[int], Any]) -> tuple[Any, Callable[[int], Any]]:
         import multiprocessing
-        import warnings
         from concurrent.futures import ProcessPoolExecutor
 
-        # Python >= 3.12 warns that a multi-threaded process forks (the torch and OpenCV
-        # thread pools); the child runs only the frame reading and the Segmenter
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_start_reader, initargs=(load,))
+        return pool, _load_in_reader
+
+    def _submit(self, t: int) -> Any:
+        import warnings
+
+        # the first submit forks; Python >= 3.12 warns that a multi-threaded process forks
+        # (the torch and OpenCV thread pools): the child runs only the frame reading and
+        # the Segmenter
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*fork.*", category=DeprecationWarning)
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
-                                             initializer=_start_reader, initargs=(load,))
-            self._load, self._n = _load_in_reader, n
-            self._futures = {t: self._pool.submit(_load_in_reader, t) for t in range(min(depth, n))}
-        self._next = len(self._futures)
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+            return super()._submit(t)
 
 
 class _BackgroundWriter:
