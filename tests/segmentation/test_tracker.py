@@ -263,6 +263,46 @@ def test_settling_frames_weigh_less_in_a_joint():
     assert ArticulatedTracker(options=TrackerOptions(joint_settle_frames=0))._settle_scale([0]).tolist() == [1.0]
 
 
+def test_frames_from_before_a_split_count_rotation_but_locate_nothing():
+    """A joint not yet established when one of its parts splits keeps the parent's frames
+    (``Joint.stale``): they count towards the relative rotation needed to establish it,
+    but are left out of where it is (the parent's zone frame need not have moved rigidly
+    with the child)."""
+    from torch_artseg.geometry.rotations import angle_to_matrix
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+    params = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
+                        Shape(one * 10.0, one, one * 4.0, None, one), GlobalDeformation(0 * one, 0 * one, -one, one),
+                        None)
+    tr = ArticulatedTracker()
+    tr.parts = [Part(1, None, 0, params), Part(2, None, 0, params)]
+    joint, p1 = torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -30.0], dtype=d)
+    # 8 frames from before the split (joint 0 -> 21 degrees, part 1's frame 6 px off at
+    # the joint, as a parent's bending zone would leave it), then 5 frames (21 -> 29 degrees)
+    ang = torch.cat([torch.linspace(0.0, 0.37, 8, dtype=d), torch.linspace(0.37, 0.5, 5, dtype=d)])
+    R1 = angle_to_matrix(ang)
+    c1 = joint - (R1 @ p1)
+    c0 = torch.zeros(13, 2, dtype=d)
+    c0[:8, 0] = -6.0
+
+    def joint_with(stale, n):
+        j = Joint(1, 1, 2, 0, torch.zeros(2, dtype=d), torch.zeros(2, dtype=d), side_a=0, side_b=0)
+        j.frames = [(torch.eye(2, dtype=d), c0[t], R1[t], c1[t]) for t in range(n)]
+        j.seen, j.ages, j.stale = [True] * n, [10] * n, stale
+        return j
+
+    sol = tr._solve_history(joint_with(8, 13))
+    assert sol is not None  # 29 degrees in all, 8 of them after the split
+    torch.testing.assert_close(sol.p0, joint, atol=0.05, rtol=0)
+    torch.testing.assert_close(sol.p1, p1, atol=0.05, rtol=0)
+    kept = tr._solve_history(joint_with(0, 13))  # the old rule: every frame locates it
+    assert kept is None or float((kept.p0 - joint).norm()) > 1.0
+    assert tr._solve_history(joint_with(8, 10)) is None  # fewer than 3 frames since the split
+    assert tr._solve_history(joint_with(0, 5)) is None  # 14 degrees: too little rotation
+
+
 def test_a_part_over_links_of_unequal_width_keeps_rounded_ends():
     # a straight chain of a thin, a wide and a thin link: one superellipse over it fits
     # best as a pointed (eps > 1) shape whose ends overshoot the data, and the new parts

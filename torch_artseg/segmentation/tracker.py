@@ -89,9 +89,12 @@ class TrackerOptions:
     both parts' centrelines (None: no prior; it matters only where the motion leaves the
     joint poorly determined, e.g. little relative rotation). restart_joint_history: when
     a part splits, its established joints are solved again from the frames after the split,
-    held loosely (joint_resplit_noise half-widths) to their estimate; a joint not yet
-    established keeps its earlier frames, as settling frames (default True; False: keep
-    every joint's history). joint_settle_frames /
+    held loosely (joint_resplit_noise half-widths, default 10: barely; 0.5 kept much of the
+    parent's bias on 3-link chains) to their estimate; a joint not yet established
+    keeps its earlier frames for how far it has turned, but only the frames after the split
+    locate it (default True; False: keep every joint's history). The parent's zone frame
+    that carried a joint need not have moved rigidly with the child (its bending zone may
+    hold the next joint). joint_settle_frames /
     joint_settle_scale: in the younger part's first joint_settle_frames frames (default 5)
     its pose is still settling after its split; the joint's noise there is
     joint_settle_scale times larger (default 3; 1: no difference).
@@ -130,7 +133,7 @@ class TrackerOptions:
     joint_axial_noise: float = 1.0
     joint_axis_prior: float | None = 0.15
     restart_joint_history: bool = True
-    joint_resplit_noise: float = 0.5
+    joint_resplit_noise: float = 10.0
     joint_settle_frames: int = 5
     joint_settle_scale: float = 3.0
     pin_coasting: bool = True
@@ -211,6 +214,7 @@ class Joint:
     frames: list = field(default_factory=list)  # (R_a, c_a, R_b, c_b) per frame since creation
     seen: list = field(default_factory=list)  # per frame: neither part was coasting
     ages: list = field(default_factory=list)  # per frame: the younger part's age (frames)
+    stale: int = 0  # leading frames recorded before a part split: rotation, not position
     residual: float = float("nan")
     reestimate: bool = False  # solve again from the frames since a part split
     before_split: Tensor | None = None  # [p_a; p_b] when it was last set
@@ -927,9 +931,10 @@ class ArticulatedTracker:
                 keep = not o.restart_joint_history
                 if not keep and not j.established:
                     # not yet established: no estimate to start again from. The parent's
-                    # frames still tell the relative rotation; they count as settling frames
+                    # frames still tell how far the joint has turned, but not where it is
+                    # (the parent's zone frame need not have moved rigidly with the child)
                     keep = True
-                    j.ages[:] = [0] * len(j.ages)
+                    j.stale = len(j.frames)
                 if not keep:
                     # the parent's zone frame need not have moved rigidly with the child
                     # (its bending zone may hold the next joint): the joint is solved
@@ -937,6 +942,7 @@ class ArticulatedTracker:
                     j.frames.clear()
                     j.seen.clear()
                     j.ages.clear()
+                    j.stale = 0
                     j.reestimate = j.established
                 reattach_joint_end(j, side, child.id, xw, p, cp, _frame_of)
                 if not keep:
@@ -1051,9 +1057,11 @@ class ArticulatedTracker:
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
         """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold
         enough relative rotation (or with ``prior``, the joint's estimate before its part
-        split, at least 3 frames) and fit a joint; None otherwise. Sets ``j.residual``."""
+        split, at least 3 frames) and fit a joint; None otherwise. Sets ``j.residual``.
+        The ``j.stale`` leading frames (from before a part split) count towards the
+        rotation only; at least 3 frames after them are needed."""
         o = self.options
-        if len(j.frames) < 3:
+        if len(j.frames) - j.stale < 3:
             return None
         R0 = torch.stack([f[0] for f in j.frames])
         c0 = torch.stack([f[1] for f in j.frames])
@@ -1070,7 +1078,10 @@ class ArticulatedTracker:
             old = torch.linalg.inv(prior.P)
             prec = prec + old
             mean = torch.linalg.solve(prec, old @ prior.x)
-        rob = solve_joint_robust(R0, c0, R1, c1, noise=noise, prior_precision=prec, prior_mean=mean, mask=seen)
+        evidence = seen.clone()
+        evidence[:j.stale] = False  # frames from before a part split locate nothing
+        rob = solve_joint_robust(R0, c0, R1, c1, noise=noise, prior_precision=prec, prior_mean=mean,
+                                 mask=evidence)
         # the motion must be consistent with a joint: the residual, measured against each
         # frame's noise (a middle link may slide along its axis), within joint_max_residual
         # half-widths for two parts of isotropic joint_noise
