@@ -425,3 +425,27 @@ def test_kink_frames_must_be_a_positive_integer():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="kink_frames"):
             TrackerOptions(kink_frames=bad)
+
+
+def test_parts_born_of_a_split_bend_less_easily():
+    """The bending energy ``0.5 k n (L theta)^2`` of a part born of a split uses
+    ``child_bending_stiffness``, the first part ``bending_stiffness``."""
+    from torch_artseg.models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Part
+    d = torch.float64
+    one = torch.ones(2, dtype=d)
+    params = PartParams(Pose(torch.zeros(2, 2, dtype=d), torch.zeros(2, dtype=d)),
+                        Shape(one, one * 8.0, one * 40.0, None, one),
+                        GlobalDeformation(0 * one, 0.01 * one, -10.0 * one, 10.0 * one), None)
+    n = torch.tensor([50.0, 30.0], dtype=d)
+    theta, L = 0.01 * 20.0, 40.0
+    for kb, kc in ((0.002, 0.008), (0.002, 0.002), (0.001, 0.0)):
+        tr = ArticulatedTracker(options=TrackerOptions(bending_stiffness=kb, child_bending_stiffness=kc))
+        tr.parts = [Part(1, None, 0, params), Part(2, 1, 0, params)]
+        e = tr._prior_energy([1, 2], n)(PartModel.from_params(params, n_nodes=None))
+        expected = 0.5 * torch.tensor([kb, kc], dtype=d) * n * (L * theta) ** 2
+        torch.testing.assert_close(e, expected)
+    for name in ("bending_stiffness", "child_bending_stiffness"):
+        for bad in (-0.001, float("nan"), True):
+            with pytest.raises(ValueError, match=name):
+                TrackerOptions(**{name: bad})
