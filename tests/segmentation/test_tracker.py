@@ -429,7 +429,8 @@ def test_kink_frames_must_be_a_positive_integer():
 
 def test_parts_born_of_a_split_bend_less_easily():
     """The bending energy ``0.5 k n (L theta)^2`` of a part born of a split uses
-    ``child_bending_stiffness``, the first part ``bending_stiffness``."""
+    ``child_bending_stiffness``, the first part ``bending_stiffness``; in an occluded frame
+    both use ``bending_stiffness``."""
     from torch_artseg.models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape
     from torch_artseg.segmentation.tracker import Part
     d = torch.float64
@@ -445,6 +446,11 @@ def test_parts_born_of_a_split_bend_less_easily():
         e = tr._prior_energy([1, 2], n)(PartModel.from_params(params, n_nodes=None))
         expected = 0.5 * torch.tensor([kb, kc], dtype=d) * n * (L * theta) ** 2
         torch.testing.assert_close(e, expected)
+        # in a frame known to be occluded a hidden joint can be neither seen nor split at:
+        # every part bends as easily as the first
+        tr._occluded = True
+        e = tr._prior_energy([1, 2], n)(PartModel.from_params(params, n_nodes=None))
+        torch.testing.assert_close(e, 0.5 * kb * n * (L * theta) ** 2)
     for name in ("bending_stiffness", "child_bending_stiffness"):
         for bad in (-0.001, float("nan"), True):
             with pytest.raises(ValueError, match=name):

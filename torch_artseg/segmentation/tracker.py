@@ -83,7 +83,10 @@ class TrackerOptions:
     times more: a link that bends next to its joint takes in its neighbour's outline there
     and carries the joint off with it: on the 37 synthetic development, held-out and box
     sequences the median joint error was 1.2 px with the first part's stiffness, 0.9 px
-    with 4 times more).
+    with 4 times more). In a frame known to be occluded every part bends with
+    bending_stiffness: a joint hidden behind the occluder can be neither seen nor split
+    at, and bending is how a part that spans it follows it (with the stiffer children, an
+    occluded 3-link chain's middle part came out of the occlusion beside its link).
     joint_min_rotation: relative rotation (radians) over the joint's frames needed to
     establish it; joint_max_residual: its residual bound in half-widths (of a part whose
     position is uncertain by joint_noise: the bound is on the residual whitened by each
@@ -387,6 +390,7 @@ class ArticulatedTracker:
         self._next_part = 1
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
+        self._occluded = False  # this frame is known to be occluded (set by step)
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
@@ -396,7 +400,8 @@ class ArticulatedTracker:
         est = [j for j in self.joints if j.established]
         k = self.options.joint_stiffness * n_data
         o = self.options
-        kb = n_data * torch.tensor([o.bending_stiffness if self.part(pid).parent is None else o.child_bending_stiffness
+        child = o.bending_stiffness if self._occluded else o.child_bending_stiffness
+        kb = n_data * torch.tensor([o.bending_stiffness if self.part(pid).parent is None else child
                                     for pid in ids], dtype=n_data.dtype, device=n_data.device)
         index = {pid: i for i, pid in enumerate(ids)}
 
@@ -562,8 +567,9 @@ class ArticulatedTracker:
             allow_split: False: no part is split in this frame (e.g. a contour cut by an
                 occluder whose corners are not the object's kinks).
             occluded: the caller knows an occluder hides part of the object in this frame:
-                its part poses neither establish a joint nor enter a joint's solution.
-                Default: ``not allow_split``.
+                its part poses neither establish a joint nor enter a joint's solution, and
+                the parts born of a split bend as easily as the first part
+                (``TrackerOptions.child_bending_stiffness``). Default: ``not allow_split``.
 
         Returns:
             :class:`FrameState`.
@@ -580,6 +586,9 @@ class ArticulatedTracker:
             p0 = init_from_moments(points.unsqueeze(0))
             self.parts.append(Part(self._next_part, None, t, p0))
             self._next_part += 1
+        if occluded is None:
+            occluded = not allow_split
+        self._occluded = bool(occluded)
         init, cov = self._predict()
         ids = [p.id for p in self.parts]
         accept = self._gate(points, init, cov)
@@ -587,8 +596,6 @@ class ArticulatedTracker:
         self._store(model, rms)
         self._pin_coasting()
         self._filter(init)
-        if occluded is None:
-            occluded = not allow_split
         # the data's nearest points on every part's outline: read by re-acquisition and the monitor
         match = self._outline_match(points, model) if allow_split or not occluded else None
         # re-acquisition runs in occluded frames too: what the occluder leaves of a link is
