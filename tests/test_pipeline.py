@@ -518,7 +518,6 @@ def test_process_prefetch_loads_in_order_and_raises_at_its_frame():
     assert state == []  # the parent's copy is untouched
 
 
-
 @needs_fork
 def test_no_reader_process_inside_a_daemonic_process(seq, tmp_path, monkeypatch):
     """A daemonic process (a multiprocessing.Pool worker) may not have children: there the

@@ -448,8 +448,7 @@ def test_parts_born_of_a_split_bend_less_easily():
         torch.testing.assert_close(e, expected)
         # in a frame known to be occluded a hidden joint can be neither seen nor split at:
         # every part bends as easily as the first
-        tr._occluded = True
-        e = tr._prior_energy([1, 2], n)(PartModel.from_params(params, n_nodes=None))
+        e = tr._prior_energy([1, 2], n, occluded=True)(PartModel.from_params(params, n_nodes=None))
         torch.testing.assert_close(e, 0.5 * kb * n * (L * theta) ** 2)
     for name in ("bending_stiffness", "child_bending_stiffness"):
         for bad in (-0.001, float("nan"), True):

@@ -390,17 +390,18 @@ class ArticulatedTracker:
         self._next_part = 1
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
-        self._occluded = False  # this frame is known to be occluded (set by step)
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
-    def _prior_energy(self, ids: list[int], n_data: Tensor):
+    def _prior_energy(self, ids: list[int], n_data: Tensor, *, occluded: bool = False):
         """Energies added to the data forces: a bending stiffness (global deformations
-        cost energy, seed's framework) and the point-to-point joint constraints."""
-        est = [j for j in self.joints if j.established]
-        k = self.options.joint_stiffness * n_data
+        cost energy, seed's framework) and the point-to-point joint constraints.
+        ``occluded``: the frame is known to be occluded (every part bends with
+        ``bending_stiffness``)."""
         o = self.options
-        child = o.bending_stiffness if self._occluded else o.child_bending_stiffness
+        est = [j for j in self.joints if j.established]
+        k = o.joint_stiffness * n_data
+        child = o.bending_stiffness if occluded else o.child_bending_stiffness
         kb = n_data * torch.tensor([o.bending_stiffness if self.part(pid).parent is None else child
                                     for pid in ids], dtype=n_data.dtype, device=n_data.device)
         index = {pid: i for i, pid in enumerate(ids)}
@@ -436,7 +437,7 @@ class ArticulatedTracker:
         return energy
 
     def _fit(self, points: Tensor, init: PartParams, ids: list[int],
-             accept: Tensor | None = None) -> tuple[PartModel, Tensor, Tensor]:
+             accept: Tensor | None = None, *, occluded: bool = False) -> tuple[PartModel, Tensor, Tensor]:
         o = self.options
         K = init.pose.translation.shape[0]
         N = points.shape[0]
@@ -462,7 +463,7 @@ class ArticulatedTracker:
                         held = {n: coast | (fixed[n] if fixed and n in fixed else torch.zeros_like(coast))
                                 for n in ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")}
                         fixed = held
-            extra = self._prior_energy(ids, weights.sum(-1))
+            extra = self._prior_energy(ids, weights.sum(-1), occluded=occluded)
             fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
         with torch.no_grad():
             samples = model(u_s)
@@ -588,11 +589,10 @@ class ArticulatedTracker:
             self._next_part += 1
         if occluded is None:
             occluded = not allow_split
-        self._occluded = bool(occluded)
         init, cov = self._predict()
         ids = [p.id for p in self.parts]
         accept = self._gate(points, init, cov)
-        model, weights, rms = self._fit(points, init, ids, accept=accept)
+        model, weights, rms = self._fit(points, init, ids, accept=accept, occluded=bool(occluded))
         self._store(model, rms)
         self._pin_coasting()
         self._filter(init)
@@ -605,7 +605,7 @@ class ArticulatedTracker:
         if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
-            model, weights, rms = self._fit(points, init, ids)
+            model, weights, rms = self._fit(points, init, ids, occluded=bool(occluded))
             self._store(model, rms, record=False)
         self._update_joints(t, occluded=bool(occluded))
         params = cat_params([p.params for p in self.parts])
