@@ -62,6 +62,7 @@ def test_summary_follows_the_contract(run):
     assert s == res.summary
     assert s["image_size"] is None and s["frames"] == seq.n_frames and s["complete"] is True
     assert s["input"].endswith("frames") and s["points"] == seq.n_points
+    assert s["one_sided"] is False  # a whole-surface cloud
     assert [p["id"] for p in s["parts"]] and all(p["id"] > 0 for p in s["parts"])
     for j in s["joints"]:
         assert len(j["position"]) == 3

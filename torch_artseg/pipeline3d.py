@@ -9,7 +9,8 @@ joints) and writes the results contract of DESIGN.md section 6 with the 3D chang
 
 - ``summary.json``: as in 2D, with ``"image_size": null``; per established joint its last
   ``position`` ``[x, y, z]``; ``input_frames``, ``complete``, ``points`` (the last frame's
-  point count) and ``input`` when known;
+  point count), ``one_sided`` (whether the clouds were taken for one-sided scans,
+  :class:`~torch_artseg.segmentation.tracker3d.Tracker3DOptions`) and ``input`` when known;
 - ``joints.csv``: ``frame,joint,part_a,part_b,x,y,z``;
 - ``parts.csv``: ``frame,part,`` then :data:`PART_COLUMNS_3D`;
 - ``labels/NNNN.npy``: uint8 ``(N,)``, the part id of every input point (0: none);
@@ -283,6 +284,8 @@ def run_point_cloud_sequence(
         extra = {"data": "point_cloud"}
         if n_points is not None:
             extra["points"] = int(n_points)
+        if tracker.one_sided is not None:
+            extra["one_sided"] = bool(tracker.one_sided)
         return summary_dict(n_done=n_done, image_size=None, tracker=tracker, state=state,
                             seconds=time.perf_counter() - start, n_input=n_frames, input_path=input_path,
                             error=error, dims=3, extra=extra)

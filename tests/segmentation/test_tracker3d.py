@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_artseg.data.synthetic3d import chain_3link_cloud, elastic_rod_cloud
+from torch_artseg.data.synthetic3d import chain_2link_cloud, chain_3link_cloud, elastic_rod_cloud
 from torch_artseg.models.part import PartModel
 from torch_artseg.segmentation.joints import solve_joint
 from torch_artseg.segmentation.tracker3d import (
@@ -24,6 +24,8 @@ from torch_artseg.segmentation.tracker3d import (
     Tracker3DOptions,
     axis_points,
     centreline_profile,
+    fit_cylinder,
+    section_coverage,
     kink_analysis,
     solve_axis_joint,
     zone_frame,
@@ -250,3 +252,134 @@ def test_step_rejects_bad_points_and_options():
         ArticulatedTracker3D(options=object())
     with pytest.raises(ValueError, match="max_points"):
         ArticulatedTracker3D(options=Tracker3DOptions(max_points=8))
+    with pytest.raises(TypeError, match="one_sided"):
+        ArticulatedTracker3D(options=Tracker3DOptions(one_sided="yes"))
+    with pytest.raises(ValueError, match="one_sided_coverage"):
+        ArticulatedTracker3D(options=Tracker3DOptions(one_sided_coverage=0.0))
+
+
+def _tube(n, radius, half_length, *, arc=math.pi, noise=0.0, seed=0):
+    """``n`` points on a straight tube along a tilted axis (angles ``[0, arc)`` about it,
+    the seen side of a one-sided scan when ``arc = pi``); returns points, a point on the
+    axis, its direction and the unit direction towards the seen side."""
+    g = np.random.default_rng(seed)
+    u = np.array([0.3, 0.9, 0.2])
+    u /= np.linalg.norm(u)
+    e1 = np.cross(u, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    c = np.array([0.4, -0.2, 1.0])
+    t = g.uniform(-half_length, half_length, n)
+    phi = g.uniform(0.0, arc, n)
+    pts = c + t[:, None] * u + radius * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    pts = pts + noise * g.standard_normal(pts.shape)
+    seen = np.cos(0.5 * arc) * e1 + np.sin(0.5 * arc) * e2
+    return pts, c, u, seen
+
+
+def test_fit_cylinder_recovers_a_half_tube():
+    r = 0.2
+    pts, c, u, seen = _tube(600, r, 1.0, noise=0.02)
+    P = torch.from_numpy(pts)
+    # start off the axis towards the seen side, tilted, with too small a radius
+    tilt = u + 0.08 * np.cross(u, seen)
+    start_c = torch.from_numpy(c + 0.3 * r * seen)
+    fit = fit_cylinder(P, start_c, torch.from_numpy(tilt), 0.8 * r)
+    assert fit.converged and fit.rms > 0
+    d = fit.direction.numpy()
+    assert math.degrees(math.acos(min(1.0, abs(float(d @ u))))) < 1.0
+    off = fit.point.numpy() - c
+    assert np.linalg.norm(off - (off @ u) * u) < 0.05 * r
+    assert float(fit.radius) == pytest.approx(r, rel=0.03)
+    # the distances to the starting axis and an algebraic fit are pulled towards the
+    # seen side; the cylinder is not: same answer with outliers (10 %, 1-3 radii off)
+    g = np.random.default_rng(1)
+    far = c + g.uniform(-1, 1, (60, 1)) * u + (1.0 + 2.0 * g.uniform(size=(60, 1))) * r * seen
+    fit2 = fit_cylinder(torch.from_numpy(np.concatenate([pts, far])), start_c, torch.from_numpy(tilt), 0.8 * r)
+    off2 = fit2.point.numpy() - c
+    assert np.linalg.norm(off2 - (off2 @ u) * u) < 0.1 * r
+    assert float(fit2.radius) == pytest.approx(r, rel=0.06)
+    # the radius held
+    held = fit_cylinder(P, start_c, torch.from_numpy(tilt), 1.1 * r, fit_radius=False)
+    assert held.converged and float(held.radius) == pytest.approx(1.1 * r, rel=1e-12)
+    # too few points: the start back, not converged; bad shapes raise
+    few = fit_cylinder(P[:5], start_c, torch.from_numpy(u), r)
+    assert not few.converged and torch.equal(few.point, start_c)
+    with pytest.raises(ValueError, match="points"):
+        fit_cylinder(P[:, :2], start_c, torch.from_numpy(u), r)
+    with pytest.raises(ValueError, match="direction"):
+        fit_cylinder(P, start_c, torch.zeros(2, dtype=torch.float64), r)
+
+
+def _model_along(c, u, half_length, half_width):
+    from torch_artseg.geometry.rotations import matrix_to_quaternion
+
+    m = PartModel(1, dim=3, n_nodes=None, dtype=torch.float64)
+    ex = np.cross(u, [0.0, 0.0, 1.0])
+    ex /= np.linalg.norm(ex)
+    R = torch.tensor(np.stack([ex, u, np.cross(ex, u)], -1))
+    with torch.no_grad():
+        m.translation.copy_(torch.tensor(c).reshape(1, 3))
+        m.rotation.copy_(matrix_to_quaternion(R).reshape(1, 4))
+        m.a2.fill_(half_length)
+        m.a1.fill_(half_width)
+        m.a3.fill_(half_width)
+    return m.params.detach()
+
+
+def test_shared_radius_centreline_and_coverage_of_a_half_tube():
+    r = 0.15
+    half, c, u, seen = _tube(4000, r, 1.5, noise=0.03, seed=3)
+    whole, *_ = _tube(4000, r, 1.5, arc=2 * math.pi, noise=0.03, seed=3)
+    p = _model_along(c, u, 1.5, r)
+    P = torch.from_numpy(half)
+
+    def offsets(prof):
+        x = prof.centroids.numpy() - c
+        x = x - (x @ u)[:, None] * u
+        return x @ seen, np.linalg.norm(x, axis=1)
+
+    alg, alg_d = offsets(centreline_profile(P, p))
+    geo, geo_d = offsets(centreline_profile(P, p, shared_radius=True))
+    # the algebraic fit of half circles is pulled towards the seen side; one radius for
+    # all slices is not, and scatters less
+    assert np.median(alg) > 0.12 * r
+    assert abs(np.median(geo)) < 0.1 * r and abs(np.median(geo)) < 0.4 * np.median(alg)
+    assert np.median(geo_d) < 0.5 * np.median(alg_d)
+    # coverage: about 2/3 of 12 sectors for the half tube (noise spills over), 1 for the whole
+    assert section_coverage(P, p) < 0.75
+    assert section_coverage(torch.from_numpy(whole), p) > 0.95
+    assert math.isnan(section_coverage(P[:0], p))
+    with pytest.raises(ValueError, match="bins"):
+        section_coverage(P, p, bins=2)
+
+
+def test_one_sided_scan_of_a_chain_is_detected_and_its_joint_within_two_percent():
+    # the half of the object that faces a depth camera (back faces culled)
+    seq = chain_2link_cloud(frames=30, seed=100, n_points=1200, view=(0.3, -0.2, 1.0))
+    tr, states = _run(seq)
+    assert tr.one_sided is True
+    assert len(tr.parts) == 2 and len(tr.splits) == 1
+    errs = _joint_errors(seq, states)
+    assert len(errs) == 1
+    (ks, med, n), = errs.values()
+    assert ks == {0} and n >= 3
+    assert med <= 0.02 * seq.size, med / seq.size
+    # each link re-centred on its tube: its axis within a fifth of its radius of the truth
+    last = states[-1].params
+    for i in range(2):
+        c = last.pose.translation[i].numpy()
+        d = [np.linalg.norm(np.cross(c - seq.link_axes[-1, k], seq.link_rotations[-1, k][:, 1])) for k in range(2)]
+        assert min(d) < 0.2 * seq.radii.min()
+    # a whole-surface cloud is not taken for a scan; the option overrides the detection
+    whole = ArticulatedTracker3D(options=FAST)
+    whole.step(torch.from_numpy(chain_2link_cloud(frames=2, seed=100, n_points=1200).points[0]))
+    assert whole.one_sided is False
+    assert ArticulatedTracker3D(options=Tracker3DOptions(one_sided=True)).one_sided is True
+
+
+def test_one_sided_scan_of_a_rod_does_not_split():
+    seq = elastic_rod_cloud(frames=30, seed=200, n_points=1200, view=(0.3, -0.2, 1.0))
+    tr, _ = _run(seq)
+    assert tr.one_sided is True
+    assert len(tr.parts) == 1 and not tr.splits

@@ -96,6 +96,9 @@ __all__ = [
     "axis_points",
     "axis_coordinates",
     "centreline_profile",
+    "section_coverage",
+    "CylinderFit",
+    "fit_cylinder",
     "kink_analysis",
     "zone_frame",
     "solve_axis_joint",
@@ -316,35 +319,25 @@ def _circle_centres(q: Tensor, idx: Tensor, nb: int, ok: Tensor) -> tuple[Tensor
     return centre, radius
 
 
-def centreline_profile(points: Tensor, params: PartParams, *,
-                       options: KinkOptions = KinkOptions()) -> CentrelineProfile:
-    """The data's centreline along a part's axis: one centre per slice.
+class _Slices(NamedTuple):
+    idx: Tensor  # (N,) slice of each datum
+    nb: int
+    ok: Tensor  # (nb,) slices with enough data, away from the data's ends
+    centres_y: Tensor  # (nb,)
+    counts: Tensor  # (nb,)
+    q: Tensor  # (N, 2) each datum in its slice's plane
+    along: Tensor  # (N,) its offset along the axis there
+    frame: tuple  # axis point, tangent, e1, e2 (nb, 3) each
 
-    The data are sliced by their coordinate along the part's bent axis
-    (:func:`axis_coordinates`, slices of ``bin_width`` half-widths). In each slice the
-    data, expressed in the plane perpendicular to the axis there, get an algebraic circle
-    fit whose centre is the slice's centre (a surface point cloud's centroid would
-    wander with the uneven spread of the points around the tube); slices whose fit fails
-    or gives a radius outside ``[0.3, 3]`` half-widths fall back to the centroid.
 
-    Args:
-        points: ``(N, 3)`` the part's data; params: the part (B = 1).
-        options: :class:`KinkOptions` (bin width, least data per slice, tip margin).
-
-    Returns:
-        :class:`CentrelineProfile` ordered by ``y``.
-    """
-    check_shape(points, ("N", 3), "points")
-    check_floating(points, "points")
+def _slices(points: Tensor, params: PartParams, options: KinkOptions) -> _Slices:
+    """The data sliced along one part's bent axis, each datum in its slice's plane."""
     hw = float(_half_width(params)[0])
     hl = float(params.half_length()[0])
     bw = options.bin_width * hw
     if not bw > 0:
         raise ValueError(f"params: expected a half-width > 0, got {hw}")
     dt, dev = points.dtype, points.device
-    if points.shape[0] == 0:
-        e = torch.zeros(0, dtype=dt, device=dev)
-        return CentrelineProfile(e, e.reshape(0, 3), e)
     y, _ = axis_coordinates(points, params)
     nb = max(1, int(math.ceil(2 * hl / bw)))
     idx = ((y + hl) / bw).floor().clamp(0, nb - 1).long()
@@ -365,13 +358,208 @@ def centreline_profile(points: Tensor, params: PartParams, *,
     rel = points - a0[idx]
     q = torch.stack([(rel * e1[idx]).sum(-1), (rel * e2[idx]).sum(-1)], -1)
     along = (rel * tan[idx]).sum(-1)
+    return _Slices(idx, nb, ok, centres_y, counts, q, along, (a0, tan, e1, e2))
+
+
+def _shared_radius_centres(sl: _Slices, cq: Tensor, radius: Tensor, good: Tensor, *,
+                           iterations: int = 4) -> Tensor:
+    """Geometric circle centres ``(nb, 2)`` of the good slices with one radius shared by
+    all of them (alternately: Gauss-Newton steps of each centre at that radius, the
+    radius as the median of the slices' mean distances), starting from ``cq``."""
+    q, idx, nb = sl.q, sl.idx, sl.nb
+    dt, dev = q.dtype, q.device
+    r = radius[good].median()
+    c = torch.where(good.unsqueeze(-1), cq, torch.zeros_like(cq))
+    use = good[idx].to(dt)
+    eye = torch.eye(2, dtype=dt, device=dev)
+    cnt = torch.zeros(nb, dtype=dt, device=dev).index_add_(0, idx, torch.ones_like(use)).clamp_min(1.0)
+    for _ in range(iterations):
+        v = q - c[idx]
+        d = v.norm(dim=-1).clamp_min(torch.finfo(dt).tiny)
+        n = v / d.unsqueeze(-1)
+        A = torch.zeros(nb, 2, 2, dtype=dt, device=dev).index_add_(
+            0, idx, n.unsqueeze(-1) * n.unsqueeze(-2) * use.view(-1, 1, 1))
+        g = torch.zeros(nb, 2, dtype=dt, device=dev).index_add_(0, idx, n * ((d - r) * use).unsqueeze(-1))
+        A = torch.where(good.view(-1, 1, 1), A, eye)
+        step = torch.linalg.solve(A + 1e-9 * eye, g.unsqueeze(-1)).squeeze(-1)
+        c = c + torch.where(good.unsqueeze(-1), step, torch.zeros_like(step))
+        dist = (q - c[idx]).norm(dim=-1)
+        r = (torch.zeros(nb, dtype=dt, device=dev).index_add_(0, idx, dist) / cnt)[good].median()
+    return torch.where(good.unsqueeze(-1), c, cq)
+
+
+def section_coverage(points: Tensor, params: PartParams, *, options: KinkOptions = KinkOptions(),
+                     bins: int = 12) -> float:
+    """How much of the tube around a part's axis its data cover: the median, over the
+    axis slices of :func:`centreline_profile`, of the fraction of ``bins`` equal angular
+    sectors about the slice's circle centre that hold data.
+
+    About 1 for a whole-surface cloud (a multi-view reconstruction, a mesh's vertices) and
+    about 1/2 for a one-sided scan (a depth camera's view of a tube: the half facing it).
+
+    Args:
+        points: ``(N, 3)`` the part's data; params: the part (B = 1).
+        options: :class:`KinkOptions` (the slicing); bins: angular sectors (>= 4).
+
+    Returns:
+        The coverage in ``[0, 1]``; nan when no slice has enough data.
+    """
+    check_shape(points, ("N", 3), "points")
+    check_floating(points, "points")
+    if bins < 4:
+        raise ValueError(f"bins: expected >= 4, got {bins}")
+    if points.shape[0] == 0:
+        return float("nan")
+    sl = _slices(points, params, options)
+    cq, radius = _circle_centres(sl.q, sl.idx, sl.nb, sl.ok)
+    good = sl.ok & torch.isfinite(radius)
+    if not bool(good.any()):
+        return float("nan")
+    v = sl.q - cq[sl.idx]
+    sector = ((torch.atan2(v[:, 1], v[:, 0]) + math.pi) / (2 * math.pi) * bins).long().clamp(0, bins - 1)
+    hit = torch.zeros(sl.nb, bins, dtype=torch.bool, device=points.device)
+    hit[sl.idx, sector] = True
+    return float(hit[good].to(points.dtype).mean(-1).median())
+
+
+def centreline_profile(points: Tensor, params: PartParams, *, options: KinkOptions = KinkOptions(),
+                       shared_radius: bool = False) -> CentrelineProfile:
+    """The data's centreline along a part's axis: one centre per slice.
+
+    The data are sliced by their coordinate along the part's bent axis
+    (:func:`axis_coordinates`, slices of ``bin_width`` half-widths). In each slice the
+    data, expressed in the plane perpendicular to the axis there, get an algebraic circle
+    fit whose centre is the slice's centre (a surface point cloud's centroid would
+    wander with the uneven spread of the points around the tube); slices whose fit fails
+    or gives a radius outside ``[0.3, 3]`` half-widths fall back to the centroid.
+
+    With ``shared_radius`` the centres are then refined by geometric circle fits with
+    one radius common to all slices (:func:`section_coverage` tells when: a one-sided
+    scan). An algebraic fit to a half circle is pulled towards the seen side and, with
+    three unknowns per slice, noisy: on a one-sided scan with 1 % noise a straight tube's
+    centreline turns by about 10 degrees from slice to slice with it and by 6 with the
+    shared radius (3-4 on a whole surface).
+
+    Args:
+        points: ``(N, 3)`` the part's data; params: the part (B = 1).
+        options: :class:`KinkOptions` (bin width, least data per slice, tip margin).
+        shared_radius: refine the centres with one radius for all slices (default False).
+
+    Returns:
+        :class:`CentrelineProfile` ordered by ``y``.
+    """
+    check_shape(points, ("N", 3), "points")
+    check_floating(points, "points")
+    hw = float(_half_width(params)[0])
+    if not options.bin_width * hw > 0:
+        raise ValueError(f"params: expected a half-width > 0, got {hw}")
+    dt, dev = points.dtype, points.device
+    if points.shape[0] == 0:
+        e = torch.zeros(0, dtype=dt, device=dev)
+        return CentrelineProfile(e, e.reshape(0, 3), e)
+    sl = _slices(points, params, options)
+    idx, nb, ok, centres_y, counts, q, along = sl.idx, sl.nb, sl.ok, sl.centres_y, sl.counts, sl.q, sl.along
+    a0, tan, e1, e2 = sl.frame
     mean_along = torch.zeros(nb, dtype=dt, device=dev).index_add_(0, idx, along) / counts.clamp_min(1.0)
     cq, radius = _circle_centres(q, idx, nb, ok)
+    good = torch.isfinite(radius) & (radius >= 0.3 * hw) & (radius <= 3.0 * hw)
+    if shared_radius and int(good.sum()) >= 3:
+        cq = _shared_radius_centres(sl, cq, radius, good)
     centroid = torch.zeros(nb, 3, dtype=dt, device=dev).index_add_(0, idx, points) / counts.clamp_min(1.0).unsqueeze(-1)
     fitted = a0 + cq[:, :1] * e1 + cq[:, 1:] * e2 + mean_along.unsqueeze(-1) * tan
-    good = torch.isfinite(radius) & (radius >= 0.3 * hw) & (radius <= 3.0 * hw)
     cen = torch.where(good.unsqueeze(-1), fitted, centroid)
     return CentrelineProfile(centres_y[ok], cen[ok], counts[ok])
+
+
+class CylinderFit(NamedTuple):
+    """A straight circular cylinder fitted to surface points (:func:`fit_cylinder`):
+    ``point (3,)`` on its axis, unit ``direction (3,)``, ``radius`` and the robustly
+    weighted ``rms`` of the radial residuals (0-dim), in the units of the input;
+    ``converged``: whether the fit succeeded (else the starting axis and radius)."""
+
+    point: Tensor
+    direction: Tensor
+    radius: Tensor
+    rms: Tensor
+    converged: bool
+
+
+def fit_cylinder(points: Tensor, point: Tensor, direction: Tensor, radius: float | Tensor, *,
+                 iterations: int = 10, scale: float = 2.0, fit_radius: bool = True) -> CylinderFit:
+    """Robust Gauss-Newton fit of a straight circular cylinder to surface points.
+
+    Minimises ``sum rho(|(x - p) x u| - r)`` (``rho``: Huber, threshold ``scale`` times
+    the residuals' median absolute deviation) over the axis, a point ``p`` moved
+    perpendicular to ``u`` and the direction ``u`` (4 degrees of freedom), and the
+    radius ``r``. The residual is geometric, so that the half of a tube that a depth
+    camera sees gives the same axis and radius as the whole tube, whereas distances to a
+    given axis or an algebraic circle fit are pulled towards the seen side.
+
+    Args:
+        points: ``(N, 3)``; point, direction: ``(3,)`` the starting axis; radius: the
+            starting radius (> 0).
+        iterations: most Gauss-Newton steps (each a 5x5 solve; default 10).
+        scale: the Huber threshold in robust standard deviations (default 2).
+        fit_radius: also fit the radius (default True; False holds it).
+
+    Returns:
+        :class:`CylinderFit`, ``converged`` False (and the starting axis and radius) when
+        there are fewer than 6 points, the system is singular or the radius leaves
+        ``(0, inf)``.
+    """
+    check_shape(points, ("N", 3), "points")
+    check_floating(points, "points")
+    check_shape(point, (3,), "point")
+    check_shape(direction, (3,), "direction")
+    dt, dev = points.dtype, points.device
+    tiny = torch.finfo(dt).tiny
+    p0 = point.to(dtype=dt, device=dev)
+    u0 = direction.to(dtype=dt, device=dev)
+    u0 = u0 / u0.norm().clamp_min(tiny)
+    r0 = torch.as_tensor(radius, dtype=dt, device=dev).reshape(())
+    nan = torch.full((), float("nan"), dtype=dt, device=dev)
+    if points.shape[0] < 6 or not bool(r0 > 0) or not bool(torch.isfinite(points).all()):
+        return CylinderFit(p0, u0, r0, nan, False)
+    p, u, r = p0, u0, r0
+    eye = torch.eye(5, dtype=dt, device=dev)
+    free_r = 1.0 if fit_radius else 0.0
+    w = torch.ones(points.shape[0], dtype=dt, device=dev)
+    for _ in range(iterations):
+        # an orthonormal pair perpendicular to u
+        ref = torch.zeros(3, dtype=dt, device=dev)
+        ref[int(u.abs().argmin())] = 1.0
+        e1 = torch.linalg.cross(u, ref)
+        e1 = e1 / e1.norm()
+        e2 = torch.linalg.cross(u, e1)
+        v = points - p
+        along = v @ u
+        perp = v - along.unsqueeze(-1) * u
+        d = perp.norm(dim=-1).clamp_min(tiny)
+        n = perp / d.unsqueeze(-1)
+        res = d - r
+        mad = (res - res.median()).abs().median()
+        c = (scale * 1.4826 * mad).clamp_min(torch.finfo(dt).eps * r)
+        w = torch.where(res.abs() <= c, torch.ones_like(res), c / res.abs())
+        n1, n2 = n @ e1, n @ e2
+        J = torch.stack([-n1, -n2, -along * n1, -along * n2, torch.full_like(d, -free_r)], -1)  # (N, 5)
+        A = J.T @ (w.unsqueeze(-1) * J)
+        if not fit_radius:
+            A = A + eye[4:5].T @ eye[4:5]
+        step = torch.linalg.lstsq(A + 1e-12 * A.diagonal().mean() * eye, -(J.T @ (w * res)).unsqueeze(-1)).solution[:, 0]
+        if not bool(torch.isfinite(step).all()):
+            return CylinderFit(p0, u0, r0, nan, False)
+        p = p + step[0] * e1 + step[1] * e2
+        u = u + step[2] * e1 + step[3] * e2
+        u = u / u.norm()
+        r = r + step[4]
+        if not bool(r > 0):
+            return CylinderFit(p0, u0, r0, nan, False)
+        if float(step.abs().max()) < 1e-10 * float(r):
+            break
+    v = points - p
+    res = (v - (v @ u).unsqueeze(-1) * u).norm(dim=-1) - r
+    rms = ((w * res.square()).sum() / w.sum().clamp_min(tiny)).sqrt()
+    return CylinderFit(p, u, r, rms, True)
 
 
 def _direction(profile: CentrelineProfile, lo: float, hi: float) -> tuple[Tensor, Tensor] | None:
@@ -605,6 +793,17 @@ class Tracker3DOptions:
     zone_stiffness: the bending zone ``[b1, b2]`` is kept at least ``min_zone``
     half-lengths long (energy ``zone_stiffness / 2`` per unit of data weight times the
     squared shortfall): a part bends like an elastic body, over a length.
+    one_sided / one_sided_coverage: whether the clouds are one-sided scans (the side of
+    the object facing a depth camera) rather than whole surfaces; None (default): decided
+    on the first frame, one-sided when the data cover less than ``one_sided_coverage`` of
+    the tube around the first part's axis (:func:`section_coverage`: about 1 for a whole
+    surface, 1/2 for a scan). All the data of a one-sided scan lie on the seen side, so
+    that every datum a model does not explain (its neighbour's near a joint, its own
+    beyond a cap that does not match) pulls it towards that side: a rigid link's pose is
+    then re-centred after each fit on a cylinder fitted to its tube
+    (:func:`fit_cylinder`, holding its radius, caps and the data within two half-widths
+    of its joints left out), and the data's centreline is measured with one radius for
+    all slices (:func:`centreline_profile`).
     align_offset / align_angle / reinit_bend: before each fit, a part whose data's
     centreline leaves its straight axis by more than ``align_offset`` half-widths (rms)
     is turned about its axis to face the bend when the bend's plane is more than
@@ -678,6 +877,8 @@ class Tracker3DOptions:
     align_angle: float = math.radians(10.0)
     reinit_bend: float = math.radians(10.0)
     rigid_turning: float = math.radians(8.0)
+    one_sided: bool | None = None
+    one_sided_coverage: float = 0.8
     seed: int = 0
 
 
@@ -778,7 +979,14 @@ class ArticulatedTracker3D:
             raise TypeError(f"options: expected a Tracker3DOptions, got {type(options).__name__}")
         if options.max_points < 32:
             raise ValueError(f"options.max_points: expected >= 32, got {options.max_points}")
+        if options.one_sided not in (None, True, False):
+            raise TypeError(f"options.one_sided: expected None, True or False, got {options.one_sided!r}")
+        if not 0.0 < options.one_sided_coverage <= 1.0:
+            raise ValueError(f"options.one_sided_coverage: expected a value in (0, 1], got {options.one_sided_coverage}")
         self.options = options
+        #: whether the clouds are one-sided scans (``options.one_sided``, or decided on the
+        #: first frame when that is None; None before it)
+        self.one_sided: bool | None = options.one_sided
         self.dtype, self.device = dtype, device
         self.parts: list[Part3D] = []
         self.joints: list[Joint3D] = []
@@ -999,6 +1207,50 @@ class ArticulatedTracker3D:
                 own = float(torch.tensor(part.rms_history[:self.options.baseline_frames]).median())
                 part.baseline_rms = own if part.inherited_rms is None else min(own, part.inherited_rms)
 
+    @torch.no_grad()
+    def _recentre(self, points: Tensor) -> None:
+        """Re-centre each straight part born of a split on a cylinder fitted to its tube
+        (one-sided scans, see :class:`Tracker3DOptions`): its axis moves onto the
+        cylinder's (the least rotation, the centre's projection), its radius is held; a
+        fit that would turn it by more than 5 degrees or move it by more than half a
+        half-width is ignored."""
+        if len(self.parts) < 2:
+            return
+        ids = [p.id for p in self.parts]
+        params = cat_params([p.params for p in self.parts])
+        weights, _, _ = self._assign(points, params, ids)
+        _, _, joints = self._segments(params, ids)
+        for i, part in enumerate(self.parts):
+            p = part.params
+            if part.parent is None or float(p.bending_angle()[0].abs()) > 1e-3:
+                continue
+            hw, hl = float(_half_width(p)[0]), float(p.half_length()[0])
+            data = points[weights[i] >= 0.5]
+            if data.shape[0] < 30:
+                continue
+            y, _ = axis_coordinates(data, p)
+            keep = y.abs() < hl - 1.5 * hw  # not the caps
+            for ia, ib, xj in joints:
+                if i in (ia, ib):
+                    keep &= (data - xj).norm(dim=-1) > 2.0 * hw
+            if int(keep.sum()) < 30:
+                continue
+            R, c = p.rotation_matrix()[0], p.pose.translation[0]
+            u = R[:, 1]
+            cyl = fit_cylinder(data[keep], c, u, hw, fit_radius=False)
+            if not cyl.converged:
+                continue
+            u2 = cyl.direction if float(cyl.direction @ u) > 0 else -cyl.direction
+            c2 = cyl.point + ((c - cyl.point) @ u2) * u2
+            if float(u2 @ u) < math.cos(math.radians(5.0)) or float((c2 - c).norm()) > 0.5 * hw:
+                continue
+            axis = torch.linalg.cross(u, u2)
+            sn = axis.norm()
+            if float(sn) > 1e-12:
+                turn = axis_angle_to_rotation_matrix((axis / sn * torch.atan2(sn, u @ u2)).reshape(1, 3))[0]
+                R = turn @ R
+            part.params = p._replace(pose=Pose(c2.reshape(1, 3), matrix_to_quaternion(R).reshape(1, 4)))
+
     # ------------------------------------------------------------------ bend alignment
     def _align(self, p: PartParams, data: Tensor, *, rigid: bool = False) -> tuple[PartParams, bool | None]:
         """Turn a part about its axis to face its data's bend and re-initialise its bending
@@ -1009,7 +1261,7 @@ class ArticulatedTracker3D:
         with ``rigid``, a part born of a split whose centreline shows no turning of at
         least ``rigid_turning``); None when the centreline is too short to tell."""
         o = self.options
-        prof = centreline_profile(data, p, options=o.kink)
+        prof = centreline_profile(data, p, options=o.kink, shared_radius=bool(self.one_sided))
         if prof.y.numel() < 6:
             return p, None
         hw = float(_half_width(p)[0])
@@ -1170,7 +1422,7 @@ class ArticulatedTracker3D:
             hw = float(_half_width(p)[0])
             hl = float(p.half_length()[0])
             data = self._part_data(points, weights, i, part)
-            prof = centreline_profile(data, p, options=o.kink)
+            prof = centreline_profile(data, p, options=o.kink, shared_radius=bool(self.one_sided))
             ka = kink_analysis(prof, half_width=hw, half_length=hl, options=o.kink,
                                history=part.turning_history[-(o.kink_frames - 1):] if o.kink_frames > 1 else ())
             part.turning_history = (part.turning_history + [ka.profile])[-max(o.kink_frames, 1):]
@@ -1190,11 +1442,13 @@ class ArticulatedTracker3D:
                direction: Tensor | None = None) -> PartParams | None:
         """A new part from the data on one side of a kink.
 
-        Its axis passes through the kink point along ``direction`` (the centreline's
-        direction on that side, from the kink analysis's slice centres; default: the
-        data's principal direction), its model ``y`` oriented so that ``toward * y`` points
-        at the kink; it runs from the data's far end to ``overlap`` half-widths past the
-        kink; its half-width is the median distance of the data to that axis.
+        Its axis and half-width are those of a cylinder fitted to the data's tube
+        (:func:`fit_cylinder`, from the line through the kink point along ``direction``, the
+        centreline's direction on that side from the kink analysis's slice centres, or the
+        data's principal direction; when that fit fails or leaves the line by more than
+        20 degrees: that line and the median distance of the data to it), its model ``y``
+        oriented so that ``toward * y`` points at the kink; it runs from the data's far end
+        to ``overlap`` half-widths past the kink point's projection on that axis.
         """
         o = self.options
         if data.shape[0] < 16:
@@ -1215,7 +1469,20 @@ class ArticulatedTracker3D:
         near = radial < 3.0 * hw  # data of this link, not of a neighbour across the kink
         if int(near.sum()) < 16:
             return None
-        s, radial = s[near], radial[near]
+        own, s, radial = data[near], s[near], radial[near]
+        # the link's axis and radius from a cylinder fit to its tube (caps left out): the
+        # line through the kink along the centreline and the distances to it are pulled
+        # towards the seen side of a one-sided scan
+        mid = 0.5 * (s.max() + s.min())
+        tube = (s - mid).abs() < 0.5 * (s.max() - s.min()) - hw
+        cyl = fit_cylinder(own[tube] if int(tube.sum()) >= 16 else own, knot, u, float(radial.median()))
+        if (cyl.converged and 0.5 * hw <= float(cyl.radius) <= 1.5 * hw
+                and float((cyl.direction @ u).abs()) > math.cos(math.radians(20.0))):
+            u = cyl.direction if float(cyl.direction @ u) > 0 else -cyl.direction
+            knot = cyl.point + ((knot - cyl.point) @ u) * u  # the kink point on the fitted axis
+            X = own - knot
+            s = X @ u
+            radial = torch.full_like(s, float(cyl.radius))
         ov = o.overlap * hw
         if toward > 0:
             lo, hi = float(torch.quantile(s, 0.01)), ov
@@ -1417,6 +1684,11 @@ class ArticulatedTracker3D:
         model = self._fit(sub, init, ids, o.first_iterations if first else o.iterations, straight)
         _, rms = self._errors(sub, model, ids)
         self._store(model, rms)
+        if self.one_sided is None:
+            cover = section_coverage(points, self.parts[0].params, options=o.kink)
+            self.one_sided = bool(cover < o.one_sided_coverage)  # nan (no slice): whole
+        if self.one_sided:
+            self._recentre(sub)
         split = None
         if allow_split:
             # the monitor sees every point (the centreline's noise falls with their number)
@@ -1429,6 +1701,8 @@ class ArticulatedTracker3D:
             model = self._fit(sub, init, ids, o.first_iterations // 2)
             _, rms = self._errors(sub, model, ids)
             self._store(model, rms, record=False)
+            if self.one_sided:
+                self._recentre(sub)
         self._update_joints(t)
         params = cat_params([p.params for p in self.parts])
         with torch.no_grad():
