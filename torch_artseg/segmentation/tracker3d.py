@@ -1217,9 +1217,9 @@ class ArticulatedTracker3D:
         if len(self.parts) < 2:
             return
         ids = [p.id for p in self.parts]
-        params = cat_params([p.params for p in self.parts])
-        weights, _, _ = self._assign(points, params, ids)
-        _, _, joints = self._segments(params, ids)
+        weights, _, _ = self._assign(points, cat_params([p.params for p in self.parts]), ids)
+        # the joints where the parts were fitted (before any of them is re-centred)
+        at = [(j, self.joint_position(j)) for j in self.joints if j.a in ids and j.b in ids]
         for i, part in enumerate(self.parts):
             p = part.params
             if part.parent is None or float(p.bending_angle()[0].abs()) > 1e-3:
@@ -1230,8 +1230,8 @@ class ArticulatedTracker3D:
                 continue
             y, _ = axis_coordinates(data, p)
             keep = y.abs() < hl - 1.5 * hw  # not the caps
-            for ia, ib, xj in joints:
-                if i in (ia, ib):
+            for j, xj in at:
+                if part.id in (j.a, j.b):
                     keep &= (data - xj).norm(dim=-1) > 2.0 * hw
             if int(keep.sum()) < 30:
                 continue
@@ -1470,6 +1470,7 @@ class ArticulatedTracker3D:
         if int(near.sum()) < 16:
             return None
         own, s, radial = data[near], s[near], radial[near]
+        width: float | None = None
         # the link's axis and radius from a cylinder fit to its tube (caps left out): the
         # line through the kink along the centreline and the distances to it are pulled
         # towards the seen side of a one-sided scan
@@ -1480,9 +1481,8 @@ class ArticulatedTracker3D:
                 and float((cyl.direction @ u).abs()) > math.cos(math.radians(20.0))):
             u = cyl.direction if float(cyl.direction @ u) > 0 else -cyl.direction
             knot = cyl.point + ((knot - cyl.point) @ u) * u  # the kink point on the fitted axis
-            X = own - knot
-            s = X @ u
-            radial = torch.full_like(s, float(cyl.radius))
+            s = (own - knot) @ u
+            width = float(cyl.radius)
         ov = o.overlap * hw
         if toward > 0:
             lo, hi = float(torch.quantile(s, 0.01)), ov
@@ -1492,8 +1492,9 @@ class ArticulatedTracker3D:
             return None
         centre = knot + u * 0.5 * (lo + hi)
         half = 0.5 * (hi - lo)
-        side = (s - 0.5 * (lo + hi)).abs() < half - 1.5 * hw  # the tube, not its end caps
-        width = float((radial[side] if int(side.sum()) >= 8 else radial).median().clamp(0.5 * hw, 1.5 * hw))
+        if width is None:
+            side = (s - 0.5 * (lo + hi)).abs() < half - 1.5 * hw  # the tube, not its end caps
+            width = float((radial[side] if int(side.sum()) >= 8 else radial).median().clamp(0.5 * hw, 1.5 * hw))
         # model x: the parent's x axis made perpendicular to the new axis
         Rp = parent.rotation_matrix()[0]
         ex = Rp[:, 0] - (Rp[:, 0] @ u) * u
