@@ -454,3 +454,65 @@ def test_parts_born_of_a_split_bend_less_easily():
         for bad in (-0.001, float("nan"), True):
             with pytest.raises(ValueError, match=name):
                 TrackerOptions(**{name: bad})
+
+
+def test_measure_width_takes_both_sides_of_an_offset_axis():
+    """A new part's axis (a chord of its parent's bent centreline) may run off its link's
+    middle: the half-width is half the distance between the two sides, not the median
+    distance of both sides' data to the axis (which the nearer side pulls down)."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    d = torch.float64
+    ys = torch.linspace(-60.0, 60.0, 121, dtype=d)
+    r = 13.0
+    one = torch.ones(1, dtype=d)
+    for offset in (0.0, 3.0, -5.0):
+        # a bar of half-width 13 along y; the new part's axis runs `offset` px beside its middle
+        pts = torch.cat([torch.stack([torch.full_like(ys, r - offset), ys], -1),
+                         torch.stack([torch.full_like(ys, -r - offset), ys], -1)])
+        child = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
+                           Shape(one, 10.0 * one, 60.0 * one, None, 0.5 * one),
+                           GlobalDeformation(0 * one, 0 * one, -14.0 * one, 14.0 * one), None)
+        out = ArticulatedTracker._measure_width(child, pts)
+        assert float(out.half_width()[0]) == pytest.approx(r, abs=1e-6), offset
+    # data on one side only: the median distance to the axis
+    pts = torch.stack([torch.full_like(ys, 11.0), ys], -1)
+    out = ArticulatedTracker._measure_width(child, pts)
+    assert float(out.half_width()[0]) == pytest.approx(11.0, abs=1e-6)
+    # the width stays within [0.5, 1.5] of the parent's
+    far = torch.cat([torch.stack([torch.full_like(ys, 19.0), ys], -1), torch.stack([torch.full_like(ys, -19.0), ys], -1)])
+    out = ArticulatedTracker._measure_width(child, far)
+    assert float(out.half_width()[0]) == pytest.approx(15.0, abs=1e-6)
+
+
+def test_shape_and_section_frames_must_be_integers():
+    for name in ("shape_frames", "section_frames"):
+        for bad in (-1, 1.5, True, None):
+            with pytest.raises(ValueError, match=name):
+                TrackerOptions(**{name: bad})
+
+
+@pytest.mark.parametrize("section", [0, 3])
+def test_section_frames_adapt_a_new_parts_cross_section_then_hold_it(section):
+    """A part born of a split keeps its length; its half-width and squareness follow the
+    data during its first ``section_frames`` frames only (none by default)."""
+    seq = robot_arm_2link(seed=0, frames=30)
+    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(section_frames=section))
+    history = {}  # part id -> [(a1, a2, eps)] per frame
+    for t in range(30):
+        s = seg.segment(seq.frames[t])
+        st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+        for k, p in enumerate(st.parts):
+            history.setdefault(p.id, []).append(tuple(float(v[k]) for v in (st.params.shape.a1, st.params.shape.a2,
+                                                                              st.params.shape.eps)))
+    assert tr.splits, "the arm did not split"
+    born = [pid for pid in history if pid not in (1,)]
+    assert born
+    for pid in born:
+        h = np.array(history[pid])  # rows: frames since the split (the split frame first)
+        assert len(h) > section + 3
+        np.testing.assert_allclose(h[:, 1], h[0, 1], rtol=0, atol=1e-12)  # the length is held
+        # after its first `section` fits the cross-section no longer changes
+        np.testing.assert_allclose(h[section + 1:, [0, 2]], np.broadcast_to(h[section, [0, 2]], h[section + 1:, [0, 2]].shape),
+                                   rtol=0, atol=1e-12)
+        if section:
+            assert np.abs(h[1:section + 1, [0, 2]] - h[0, [0, 2]]).max() > 1e-6  # it did adapt

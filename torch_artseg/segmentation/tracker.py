@@ -73,6 +73,22 @@ class TrackerOptions:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
+    shape_frames / section_frames: a part born of a split adapts its whole shape (half-width,
+    half-length, squareness, tapering) during its first shape_frames frames and its
+    cross-section (half-width and squareness) during its first section_frames frames
+    (both default 0: the shape set at the split is held, and only the pose and the
+    bending follow the data). Adapting the cross-section helps where the parent's
+    squareness, fitted to the whole object, is wrong for a link (an ellipse, capped at
+    ``max_squareness``, over a thin, a wide and a thin capsule link leaves the link's
+    corners to its neighbour, which bends to take them in and carries the joint off: 7.3
+    px on one synthetic chain, 0.95 px with section_frames=5). But a new part that spans
+    a joint not yet found can take up that joint's bend in its cross-section while it
+    adapts: on a chain whose second joint bends by 55 degrees over 9 frames just after the
+    first split, section_frames=5 let the part square off (eps 0.1, rms 0.7 -> 3.0 px)
+    instead of bending, and it never split. On the 37 synthetic development, held-out and
+    box sequences section_frames=5 gave joints within 2.5 px on 45 instead of 43 of 47, on
+    the second renderer 47 instead of 46 of 48 part counts but 46 instead of 49 of 71
+    joints within 2.5 px; adapting the half-width alone gained nothing.
     max_squareness: upper bound on the parts' squareness ``eps`` (default 1.0: ends
     rounded or square, never pointed; a single part over a thin, a wide and a thin link
     otherwise fits a pointed shape whose ends overshoot the data, and its children inherit
@@ -149,6 +165,7 @@ class TrackerOptions:
     pin_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
+    section_frames: int = 0
     max_squareness: float = 1.0
     bending_stiffness: float = 0.002
     child_bending_stiffness: float = 0.008
@@ -165,6 +182,10 @@ class TrackerOptions:
     def __post_init__(self) -> None:
         if isinstance(self.kink_frames, bool) or not isinstance(self.kink_frames, int) or self.kink_frames < 1:
             raise ValueError(f"kink_frames: expected an integer >= 1, got {self.kink_frames!r}")
+        for name in ("shape_frames", "section_frames"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
         for name in ("bending_stiffness", "child_bending_stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
@@ -447,10 +468,15 @@ class ArticulatedTracker:
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
                            robust_scale=o.robust_scale)
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
-        # a part's shape adapts during its first frames, then is held (rigid parts)
-        rigid = torch.tensor([self.part(pid).age >= o.shape_frames and self.part(pid).parent is not None
-                              for pid in ids], device=points.device)
-        fixed = {n: rigid for n in ("a1", "a2", "eps", "taper")} if bool(rigid.any()) else None
+        # a new part's shape may adapt during its first frames, then is held (rigid parts): its
+        # cross-section (half-width, squareness) for section_frames, the rest for shape_frames
+        born = [self.part(pid).parent is not None for pid in ids]
+        ages = [self.part(pid).age for pid in ids]
+        whole = torch.tensor([b and a >= o.shape_frames for b, a in zip(born, ages)], device=points.device)
+        section = torch.tensor([b and a >= max(o.shape_frames, o.section_frames) for b, a in zip(born, ages)],
+                               device=points.device)
+        fixed = ({"a1": section, "a2": whole, "eps": section, "taper": whole}
+                 if bool(whole.any() or section.any()) else None)
         for r in range(o.rounds if K > 1 else 1):
             with torch.no_grad():
                 if K > 1:
@@ -978,15 +1004,24 @@ class ArticulatedTracker:
 
     @staticmethod
     def _measure_width(p: PartParams, points: Tensor) -> PartParams:
-        """Half-width of a new part from its side data: the median distance to its axis of
-        the data that project onto the axis' interior (fleshy parts differ in width)."""
+        """Half-width of a new part from its side data (fleshy parts differ in width): of
+        the data that project onto the axis' interior, half the distance between the median
+        offsets of the two sides. (The median distance to the axis of both sides together
+        is pulled towards the nearer side where the axis, a chord of the parent's bent
+        centreline, runs off the link's middle: 5.8 and 13.6 px sides gave 8.8 px for a
+        link of radius 13.9.) With fewer than 4 data on a side, the median distance."""
         R, c = _frame_of(p)
         q = (points - c[0]) @ R[0]
         hl, hw = float(p.half_length()[0]), float(p.half_width()[0])
         side = (q[:, 1].abs() < hl - 2.0 * hw) & (q[:, 0].abs() < 2.0 * hw)
         if int(side.sum()) < 8:
             return p
-        w = q[side, 0].abs().median().clamp(0.5 * hw, 1.5 * hw)
+        x = q[side, 0]
+        if int((x < 0).sum()) >= 4 and int((x > 0).sum()) >= 4:
+            w = 0.5 * (x[x > 0].median() - x[x < 0].median())
+        else:
+            w = x.abs().median()
+        w = w.clamp(0.5 * hw, 1.5 * hw)
         return p._replace(shape=p.shape._replace(a1=(w / p.shape.a0[0]).reshape(1)))
 
     @staticmethod
