@@ -516,3 +516,31 @@ def test_section_frames_adapt_a_new_parts_cross_section_then_hold_it(section):
                                    rtol=0, atol=1e-12)
         if section:
             assert np.abs(h[1:section + 1, [0, 2]] - h[0, [0, 2]]).max() > 1e-6  # it did adapt
+
+
+def test_section_guard_holds_a_cross_section_whose_fit_got_worse():
+    """A new part still adapting its cross-section whose error of fit grows by more than
+    ``section_guard`` times in a frame holds it for good (the frame is fitted again)."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+    params = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)), Shape(one, 8 * one, 40 * one, None, one),
+                        GlobalDeformation(0 * one, 0 * one, -10 * one, 10 * one), None)
+    tr = ArticulatedTracker(options=TrackerOptions(section_frames=5, section_guard=1.5))
+    root, young, old = Part(1, None, 0, params), Part(2, 1, 0, params), Part(3, 1, 0, params)
+    root.rms_history, young.rms_history, old.rms_history = [1.0], [1.0, 1.0], [1.0] * 6
+    tr.parts = [root, young, old]
+    # within the bound: nothing held
+    assert not tr._guard_sections([1, 2, 3], torch.tensor([9.0, 1.4, 9.0], dtype=d))
+    assert not young.section_held
+    # the young part's error grew by more than 1.5 times: held; the first part and a part
+    # past its section_frames are not concerned
+    assert tr._guard_sections([1, 2, 3], torch.tensor([9.0, 1.6, 9.0], dtype=d))
+    assert young.section_held and not root.section_held and not old.section_held
+    assert not tr._guard_sections([1, 2, 3], torch.tensor([9.0, 9.0, 9.0], dtype=d))  # held once
+    off = ArticulatedTracker(options=TrackerOptions(section_frames=5, section_guard=None))
+    for bad in (1.0, 0.5, True, float("nan")):
+        with pytest.raises(ValueError, match="section_guard"):
+            TrackerOptions(section_guard=bad)
+    assert off.options.section_guard is None

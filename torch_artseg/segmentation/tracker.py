@@ -73,22 +73,27 @@ class TrackerOptions:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
-    shape_frames / section_frames: a part born of a split adapts its whole shape (half-width,
-    half-length, squareness, tapering) during its first shape_frames frames and its
-    cross-section (half-width and squareness) during its first section_frames frames
-    (both default 0: the shape set at the split is held, and only the pose and the
-    bending follow the data). Adapting the cross-section helps where the parent's
-    squareness, fitted to the whole object, is wrong for a link (an ellipse, capped at
-    ``max_squareness``, over a thin, a wide and a thin capsule link leaves the link's
-    corners to its neighbour, which bends to take them in and carries the joint off: 7.3
-    px on one synthetic chain, 0.95 px with section_frames=5). But a new part that spans
-    a joint not yet found can take up that joint's bend in its cross-section while it
-    adapts: on a chain whose second joint bends by 55 degrees over 9 frames just after the
-    first split, section_frames=5 let the part square off (eps 0.1, rms 0.7 -> 3.0 px)
-    instead of bending, and it never split. On the 37 synthetic development, held-out and
-    box sequences section_frames=5 gave joints within 2.5 px on 45 instead of 43 of 47, on
-    the second renderer 47 instead of 46 of 48 part counts but 46 instead of 49 of 71
-    joints within 2.5 px; adapting the half-width alone gained nothing.
+    shape_frames / section_frames / section_guard: a part born of a split adapts its whole
+    shape (half-width, half-length, squareness, tapering) during its first shape_frames
+    frames (default 0) and its cross-section (half-width and squareness) during its first
+    section_frames frames (default 5); then its shape is held, and only its pose and
+    bending follow the data. The length and tapering set at the split are kept. The
+    cross-section is fitted again because the split sets it from the parent, whose
+    squareness fits the whole object, not each link (an ellipse, capped at
+    ``max_squareness``, over a thin, a wide and a thin capsule link left the links'
+    corners to a neighbour, which bent to take them in and carried the joint 7.3 px off;
+    0.4 px with section_frames=5). A new part that spans a joint not yet found could take
+    up that joint's growing bend in its cross-section instead of bending (on a chain whose
+    second joint bends by 55 degrees over 9 frames just after the first split, it squared
+    off, eps 0.1 and rms 0.7 -> 3.0 px, and never split): a part whose error of fit grows
+    by more than section_guard times (default 1.5; None: no guard) from one frame to the
+    next while its cross-section adapts holds it from then on, and that frame is fitted
+    again. Measured against section_frames=0 (both with the two-sided width of the split,
+    see ``_measure_width``): on the 37 synthetic development, held-out and box sequences
+    joints within 2.5 px 43 -> 44 of 47 and the sum of their median errors 54.7 -> 47.2
+    px; on the second renderer part counts 46 -> 47 of 48, joints within 2.5 px 48 -> 49;
+    on the chains of strongly unequal link widths part counts 4 -> 6 of 6; under occlusion
+    the arm's labels on its occluded frames 0.90 -> 0.84.
     max_squareness: upper bound on the parts' squareness ``eps`` (default 1.0: ends
     rounded or square, never pointed; a single part over a thin, a wide and a thin link
     otherwise fits a pointed shape whose ends overshoot the data, and its children inherit
@@ -165,7 +170,8 @@ class TrackerOptions:
     pin_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
-    section_frames: int = 0
+    section_frames: int = 5
+    section_guard: float | None = 1.5
     max_squareness: float = 1.0
     bending_stiffness: float = 0.002
     child_bending_stiffness: float = 0.008
@@ -186,6 +192,9 @@ class TrackerOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+        g = self.section_guard
+        if g is not None and not (isinstance(g, (int, float)) and not isinstance(g, bool) and g > 1):
+            raise ValueError(f"section_guard: expected None or a number > 1, got {g!r}")
         for name in ("bending_stiffness", "child_bending_stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
@@ -211,6 +220,7 @@ class Part:
     support: list = field(default_factory=list)  # data weight each frame
     coasting: bool = False
     coast_frames: int = 0
+    section_held: bool = False  # its cross-section no longer adapts (see TrackerOptions.section_guard)
 
     @property
     def age(self) -> int:
@@ -473,8 +483,8 @@ class ArticulatedTracker:
         born = [self.part(pid).parent is not None for pid in ids]
         ages = [self.part(pid).age for pid in ids]
         whole = torch.tensor([b and a >= o.shape_frames for b, a in zip(born, ages)], device=points.device)
-        section = torch.tensor([b and a >= max(o.shape_frames, o.section_frames) for b, a in zip(born, ages)],
-                               device=points.device)
+        section = torch.tensor([b and (a >= max(o.shape_frames, o.section_frames) or self.part(pid).section_held)
+                                for b, a, pid in zip(born, ages, ids)], device=points.device)
         fixed = ({"a1": section, "a2": whole, "eps": section, "taper": whole}
                  if bool(whole.any() or section.any()) else None)
         for r in range(o.rounds if K > 1 else 1):
@@ -499,7 +509,22 @@ class ArticulatedTracker:
             if accept is not None:
                 weights = weights * accept.to(weights.dtype)
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
+        if o.section_guard is not None and self._guard_sections(ids, rms):
+            return self._fit(points, init, ids, accept, occluded=occluded)
         return model, weights, rms
+
+    def _guard_sections(self, ids: list[int], rms: Tensor) -> bool:
+        """Hold for good the cross-section of each part still adapting it whose error of
+        fit ``rms (K,)`` grew by more than ``section_guard`` times since its last frame;
+        True if any was (the frame is then fitted again)."""
+        o = self.options
+        held = False
+        for k, pid in enumerate(ids):
+            p = self.part(pid)
+            if (p.parent is not None and not p.section_held and p.age < max(o.shape_frames, o.section_frames)
+                    and p.rms_history and float(rms[k]) > o.section_guard * p.rms_history[-1]):
+                p.section_held = held = True
+        return held
 
     def _pin_coasting(self) -> None:
         """A coasting part keeps its predicted rotation but stays joined: it is moved so that
