@@ -78,7 +78,21 @@ def _check_cloud(arr: np.ndarray, name: str) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = b"PK"
+
+
 def _read_npy(path: Path) -> np.ndarray:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(_NPY_MAGIC))
+    except OSError as exc:
+        raise InputError(f"cannot read point-cloud file '{path}': {exc.strerror or exc}") from None
+    # NumPy reads any file that is neither .npy nor .npz as a pickle, and with pickles
+    # refused its message speaks of pickled data: say what the file is not instead
+    if not head.startswith(_NPY_MAGIC) and not head.startswith(_ZIP_MAGIC):
+        raise InputError(f"'{path}': not a NumPy .npy file (it does not begin with the .npy magic "
+                         f"string; corrupt, or another format under a .npy name)")
     try:
         arr = np.load(path, allow_pickle=False)
     except ValueError as exc:  # object arrays, or a corrupt header
