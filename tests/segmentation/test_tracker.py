@@ -544,3 +544,32 @@ def test_section_guard_holds_a_cross_section_whose_fit_got_worse():
         with pytest.raises(ValueError, match="section_guard"):
             TrackerOptions(section_guard=bad)
     assert off.options.section_guard is None
+
+
+def test_joint_position_trusts_a_middle_link_little_along_its_axis():
+    """The reported joint combines the two parts' points by their covariances: a middle
+    link (both ends joints) is located along its axis only by its joints, so there its
+    point counts for little; across, and between two parts of one joint, it is the mean."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def part(pid, xy):
+        return Part(pid, 1, 0, PartParams(Pose(torch.tensor([xy], dtype=d), torch.zeros(1, dtype=d)),
+                                          Shape(one, 8 * one, 40 * one, None, 0.5 * one),
+                                          GlobalDeformation(0 * one, 0 * one, -10 * one, 10 * one), None))
+    o = TrackerOptions()
+    tr = ArticulatedTracker(options=o)
+    tr.parts = [part(2, [0.0, 0.0]), part(3, [0.0, 80.0]), part(4, [0.0, -80.0])]
+    # part 2 carries the joint at (0, 40), part 3 at (1, 44) (model frames = world frames here)
+    j = Joint(1, 2, 3, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([1.0, -36.0], dtype=d))
+    other = Joint(2, 4, 2, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))
+    tr.joints = [j]
+    torch.testing.assert_close(tr.joint_position(j), torch.tensor([0.5, 42.0], dtype=d))  # two leaves: the midpoint
+    tr.joints = [j, other]  # part 2 is now a middle link
+    x = tr.joint_position(j)
+    lat, ax = o.joint_noise * 8.0, o.joint_axial_noise * 8.0
+    y = (40.0 / ax ** 2 + 44.0 / lat ** 2) / (1 / ax ** 2 + 1 / lat ** 2)
+    torch.testing.assert_close(x, torch.tensor([0.5, y], dtype=d))
+    assert y > 43.9

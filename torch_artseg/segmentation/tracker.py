@@ -1095,8 +1095,25 @@ class ArticulatedTracker:
         return c[0] + R[0] @ j.point_in(pid)
 
     def joint_position(self, j: Joint) -> Tensor:
-        """World position ``(d,)``: midpoint of the joint's point on each part."""
-        return 0.5 * (self._joint_point(j, j.a) + self._joint_point(j, j.b))
+        """World position ``(d,)``: the joint's point on each part, combined by the inverse of
+        each one's covariance (the noise model of the joint's equations, ``_joint_noise``):
+        a part whose both ends are joints (a middle link) is located along its axis only by
+        them and may slide along it, so its point counts there for little; two parts of one
+        joint each, of equal widths, give the midpoint."""
+        o = self.options
+        n_joints: dict[int, int] = {}
+        for k in self.joints:
+            for pid in (k.a, k.b):
+                n_joints[pid] = n_joints.get(pid, 0) + 1
+        xs, ws = [], []
+        for pid in (j.a, j.b):
+            p = self.part(pid).params
+            hw = p.half_width()[0]
+            R, c = _frame_of(p, j.side_of(pid))
+            axial = o.joint_axial_noise if n_joints.get(pid, 0) >= 2 else o.joint_noise
+            xs.append(c[0] + R[0] @ j.point_in(pid))
+            ws.append(torch.linalg.inv(link_point_noise(R[0], o.joint_noise * hw, axial * hw)))
+        return torch.linalg.solve(ws[0] + ws[1], ws[0] @ xs[0] + ws[1] @ xs[1])
 
     def _joint_noise(self, j: Joint, Ra: Tensor, Rb: Tensor) -> tuple[Tensor, Tensor, float]:
         """Per-frame residual covariance ``(T, 2, 2)`` of seed eq. (8) for joint ``j`` with
