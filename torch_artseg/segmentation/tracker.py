@@ -480,11 +480,10 @@ class ArticulatedTracker:
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
         # a new part's shape may adapt during its first frames, then is held (rigid parts): its
         # cross-section (half-width, squareness) for section_frames, the rest for shape_frames
-        born = [self.part(pid).parent is not None for pid in ids]
-        ages = [self.part(pid).age for pid in ids]
-        whole = torch.tensor([b and a >= o.shape_frames for b, a in zip(born, ages)], device=points.device)
-        section = torch.tensor([b and (a >= max(o.shape_frames, o.section_frames) or self.part(pid).section_held)
-                                for b, a, pid in zip(born, ages, ids)], device=points.device)
+        parts = [self.part(pid) for pid in ids]
+        whole = torch.tensor([p.parent is not None and p.age >= o.shape_frames for p in parts], device=points.device)
+        section = torch.tensor([p.parent is not None and not self._section_adapts(p) for p in parts],
+                               device=points.device)
         fixed = ({"a1": section, "a2": whole, "eps": section, "taper": whole}
                  if bool(whole.any() or section.any()) else None)
         for r in range(o.rounds if K > 1 else 1):
@@ -517,14 +516,20 @@ class ArticulatedTracker:
         """Hold for good the cross-section of each part still adapting it whose error of
         fit ``rms (K,)`` grew by more than ``section_guard`` times since its last frame;
         True if any was (the frame is then fitted again)."""
-        o = self.options
         held = False
         for k, pid in enumerate(ids):
             p = self.part(pid)
-            if (p.parent is not None and not p.section_held and p.age < max(o.shape_frames, o.section_frames)
-                    and p.rms_history and float(rms[k]) > o.section_guard * p.rms_history[-1]):
+            if (self._section_adapts(p) and p.rms_history
+                    and float(rms[k]) > self.options.section_guard * p.rms_history[-1]):
                 p.section_held = held = True
         return held
+
+    def _section_adapts(self, p: Part) -> bool:
+        """Whether part ``p``'s cross-section (half-width, squareness) follows the data in
+        this frame: a part born of a split, in its first ``max(shape_frames,
+        section_frames)`` frames, unless the guard has held it."""
+        o = self.options
+        return p.parent is not None and not p.section_held and p.age < max(o.shape_frames, o.section_frames)
 
     def _pin_coasting(self) -> None:
         """A coasting part keeps its predicted rotation but stays joined: it is moved so that
@@ -1100,20 +1105,23 @@ class ArticulatedTracker:
         a part whose both ends are joints (a middle link) is located along its axis only by
         them and may slide along it, so its point counts there for little; two parts of one
         joint each, of equal widths, give the midpoint."""
-        o = self.options
-        n_joints: dict[int, int] = {}
-        for k in self.joints:
-            for pid in (k.a, k.b):
-                n_joints[pid] = n_joints.get(pid, 0) + 1
         xs, ws = [], []
         for pid in (j.a, j.b):
-            p = self.part(pid).params
-            hw = p.half_width()[0]
-            R, c = _frame_of(p, j.side_of(pid))
-            axial = o.joint_axial_noise if n_joints.get(pid, 0) >= 2 else o.joint_noise
+            R, c = _frame_of(self.part(pid).params, j.side_of(pid))
             xs.append(c[0] + R[0] @ j.point_in(pid))
-            ws.append(torch.linalg.inv(link_point_noise(R[0], o.joint_noise * hw, axial * hw)))
+            ws.append(torch.linalg.inv(self._carried_noise(pid, R[0])))
         return torch.linalg.solve(ws[0] + ws[1], ws[0] @ xs[0] + ws[1] @ xs[1])
+
+    def _carried_noise(self, pid: int, R: Tensor) -> Tensor:
+        """Covariance ``(..., 2, 2)`` of a joint's point carried by part ``pid`` with zone
+        rotations ``R (..., 2, 2)``: ``joint_noise`` half-widths, but ``joint_axial_noise``
+        along the axis of a part whose both ends are joints (a middle link: only they
+        locate it there)."""
+        o = self.options
+        hw = float(self.part(pid).params.half_width()[0])
+        middle = sum(pid in (k.a, k.b) for k in self.joints) >= 2
+        axial = o.joint_axial_noise if middle else o.joint_noise
+        return link_point_noise(R, o.joint_noise * hw, axial * hw)
 
     def _joint_noise(self, j: Joint, Ra: Tensor, Rb: Tensor) -> tuple[Tensor, Tensor, float]:
         """Per-frame residual covariance ``(T, 2, 2)`` of seed eq. (8) for joint ``j`` with
@@ -1125,17 +1133,11 @@ class ArticulatedTracker:
         ``joint_axial_noise`` half-widths there. The prior (``joint_axis_prior`` half-widths,
         None: none) holds the joint near each part's centreline."""
         o = self.options
-        n_joints = {}
-        for k in self.joints:
-            for pid in (k.a, k.b):
-                n_joints[pid] = n_joints.get(pid, 0) + 1
         noise, prec, hws = 0.0, torch.zeros(4, 4, dtype=Ra.dtype, device=Ra.device), []
         for n, (pid, R) in enumerate(((j.a, Ra), (j.b, Rb))):
-            p = self.part(pid).params
-            hw = float(p.half_width()[0])
+            hw = float(self.part(pid).params.half_width()[0])
             hws.append(hw)
-            axial = o.joint_axial_noise if n_joints.get(pid, 0) >= 2 else o.joint_noise
-            noise = noise + link_point_noise(R, o.joint_noise * hw, axial * hw)
+            noise = noise + self._carried_noise(pid, R)
             if o.joint_axis_prior is not None:
                 prec[2 * n, 2 * n] = 1.0 / (o.joint_axis_prior * hw) ** 2
         return noise, prec, min(hws)
