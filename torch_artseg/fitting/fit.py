@@ -25,8 +25,7 @@ from torch import Tensor
 from .._checks import check_finite, check_floating, check_shape
 from .._ops import sqnorm
 from ..geometry.rotations import matrix_to_quaternion
-from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
-                           part_points)
+from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, _map, _part_points, contour_u_even)
 from .correspondence import closest_points
 from .forces import weighted_data_energy
 from .optimizer import PhysicsOptimizer
@@ -195,19 +194,6 @@ def _samples_u(model: PartModel, n: int | tuple[int, int]) -> Tensor:
     return _grid_uv(n, dt, dev)
 
 
-def _replace(p: PartParams, name: str, value: Tensor) -> PartParams:
-    pose, shape, g = p.pose, p.shape, p.deformation
-    if name in Pose._fields:
-        pose = pose._replace(**{name: value})
-    elif name in Shape._fields:
-        shape = shape._replace(**{name: value})
-    elif name in GlobalDeformation._fields:
-        g = g._replace(**{name: value})
-    else:
-        return p._replace(local=value)
-    return PartParams(pose, shape, g, p.local)
-
-
 def _fd_step(name: str, half_length: Tensor) -> Tensor:
     p = _LENGTH_POWER.get(name, 0)
     return 1e-5 * half_length ** p
@@ -223,26 +209,33 @@ def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str], items: 
         base = base.select(items)
     B = base.pose.translation.shape[0]
     hl = base.half_length()
-    moved, steps = [], []
-    for name in names:
-        val = getattr(model, name).detach()
-        if items is not None:
-            val = val[items]
-        flat = val.reshape(B, -1)
+    sizes = [getattr(model, name)[0].numel() for name in names]
+    P = sum(sizes)
+    # P moved copies and the base, parameter-major (copy k is items k B .. k B + B - 1),
+    # the base last: every parameter repeated P + 1 times, then copy k's coordinate moved
+    stacked = _map(base, lambda t: t.repeat(P + 1, *([1] * (t.dim() - 1))))
+    steps, k = [], 0
+    for name, n in zip(names, sizes):
         # b1 is only ever moved down, the others up (b2 too), so that b1 <= b2 holds
         h = _fd_step(name, hl) * (-1.0 if name == "b1" else 1.0)
-        for k in range(flat.shape[1]):
-            v = flat.clone()
-            v[:, k] = v[:, k] + h
-            moved.append(_replace(base, name, v.reshape(val.shape)))
-            steps.append(h)
-    P = len(steps)
-    stacked = cat_params(moved + [base])  # ((P + 1) B) items, parameter-major, the base last
+        col = _field(stacked, name).view(P + 1, B, n)
+        for i in range(n):
+            col[k + i, :, i] += h
+        steps.append(h.expand(n, B))
+        k += n
     u_rep = u_corr.repeat(P + 1, *([1] * (u_corr.dim() - 1)))
-    x = part_points(stacked, u_rep, fem=model.fem).reshape(P + 1, B, *u_corr.shape[1:2], -1)
-    h = torch.stack(steps, 0).reshape(P, B, 1, 1)
+    x = _part_points(stacked, u_rep, model.fem, "world", checked=False).reshape(P + 1, B, *u_corr.shape[1:2], -1)
+    h = torch.cat(steps, 0).reshape(P, B, 1, 1)
     J = (x[:P] - x[P:]) / h  # (P, B, N, d): forward differences
     return J.permute(1, 2, 3, 0)
+
+
+def _field(p: PartParams, name: str) -> Tensor:
+    """The named global parameter of ``p`` (a field of its pose, shape or deformation)."""
+    for group in (p.pose, p.shape, p.deformation):
+        if name in group._fields:
+            return getattr(group, name)
+    raise KeyError(name)
 
 
 def _polyline_u(u_s: Tensor, t: Tensor) -> Tensor:
@@ -332,7 +325,10 @@ _LENGTH_POWER = {"translation": 1, "a1": 1, "a2": 1, "a3": 1, "b1": 1, "b2": 1, 
                  "rotation": 0, "eps": 0, "taper": 0, "b0": -1}
 
 
-def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = 1e-4) -> Tensor:
+_FLOOR_REL = 1e-4  # the damping floor per datum, relative to length^(2 - 2 p)
+
+
+def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = _FLOOR_REL) -> Tensor:
     p = _LENGTH_POWER.get(name, 0)
     return rel * n_data * half_length ** (2 - 2 * p)
 
@@ -436,6 +432,10 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         opt = PhysicsOptimizer(groups, dt=0.5, grow=2.0, dt_max=1.0, rtol=o.rtol, patience=2, project=model.project_)
         include_local = stage == "local"
 
+        # the damping floor's power of the half-length, per flat coordinate of the global group
+        floor_power = torch.tensor([2 - 2 * _LENGTH_POWER.get(n, 0) for n in glob
+                                    for _ in range(getattr(model, n)[0].numel())],
+                                   dtype=points.dtype, device=points.device)
         # flat indices (per item) of held parameters in the global group
         hold = None
         if fixed:
@@ -500,8 +500,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                     wj = sel(ws).repeat_interleave(J.shape[1] // ws.shape[1], dim=1).unsqueeze(-1)
                     D = J.transpose(1, 2) @ (wj * J)
                     hl = model.params.half_length().detach()
-                    floor = torch.cat([_damping_floor(n, n_data, hl).unsqueeze(-1).expand(B, getattr(model, n)[0].numel())
-                                       for n in glob], -1)
+                    floor = _FLOOR_REL * n_data.unsqueeze(-1) * hl.unsqueeze(-1) ** floor_power
                     D = D + torch.diag_embed(sel(floor))
                     if hold is not None:
                         # decouple held entries: zero their rows/columns, unit diagonal
@@ -528,7 +527,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             if log:
                 with torch.no_grad():
                     de, ke, _ = energies(include_local, cache.current)
-                    rms = _rms(model, points, mask, u_s, closed, cache.current)
+                    rms = _rms(points, model(u_s), mask, closed, cache.current)
                 hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
             if bool(opt.converged.all()):
                 break
@@ -536,17 +535,25 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     for p in model.parameters():
         p.requires_grad_(True)
     with torch.no_grad():
-        de, ke, _ = energies(local and model.local is not None, cache.current)
-        rms = _rms(model, points, mask, u_s, closed, cache.current)
-    return FitResult(model, model.params.detach(), rms, iterations, converged, de + ke, hist)
+        if samples_now is not None and opt._energy is not None:
+            # the last stage's optimizer holds the energies at the accepted parameters (with
+            # their correspondences, cache.current), whose samples are samples_now
+            energy = opt._energy.clone()
+            rms = _rms(points, samples_now, mask, closed, cache.current)
+        else:  # no step was taken
+            de, ke, _ = energies(local and model.local is not None, cache.current)
+            energy = de + ke
+            rms = _rms(points, model(u_s), mask, closed, cache.current)
+    return FitResult(model, model.params.detach(), rms, iterations, converged, energy, hist)
 
 
 @torch.no_grad()
-def _rms(model: PartModel, points: Tensor, mask: Tensor, u_s: Tensor, closed: bool,
-         index: Tensor | None = None) -> Tensor:
-    corr = closest_points(points, model(u_s), closed=closed, index=index)
+def _rms(points: Tensor, samples: Tensor, mask: Tensor, closed: bool, index: Tensor | None = None) -> Tensor:
+    corr = closest_points(points, samples, closed=closed, index=index)
     m = mask.to(points.dtype)
     return torch.sqrt((corr.sq_dist * m).sum(-1) / m.sum(-1).clamp_min(1.0))
+
+
 
 
 def fit_part(points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,

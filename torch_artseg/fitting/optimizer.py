@@ -137,7 +137,10 @@ class PhysicsOptimizer(torch.optim.Optimizer):
                     yield g, p
 
     def _bview(self, t: Tensor, p: Tensor) -> Tensor:
-        return t.reshape(-1, *([1] * (p.dim() - 1))).to(p.dtype)
+        """Per-item ``t (B,)`` shaped to broadcast against ``p (B, ...)``, in its dtype."""
+        if p.dim() > 1:
+            t = t.reshape(-1, *([1] * (p.dim() - 1)))
+        return t if t.dtype == p.dtype else t.to(p.dtype)
 
     @torch.no_grad()
     def _init(self, energy: Tensor) -> None:
@@ -181,7 +184,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             self.accepted = ok & active
             for g, p in self._params():
                 st = self.state[p]
-                okv = self._bview(ok, p).bool()
+                okv = ok if p.dim() == 1 else ok.reshape(-1, *([1] * (p.dim() - 1)))
                 p.copy_(torch.where(okv, p, st["q0"]))
                 if p.grad is not None and "g0" in st:
                     st["g0"] = torch.where(okv, p.grad, st["g0"])
@@ -225,9 +228,8 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         """
         B = scale_b.shape[0]
         if held is not None:
-            steps = [ps for g in self.param_groups for ps in self._group_steps(g, held or None)]
-            return steps, self._decrement(steps, held, B, scale_b), held
-        raw = [ps for g in self.param_groups for ps in self._group_steps(g)]
+            return (*self._all_steps(held or None, scale_b), held)
+        raw, dec = self._all_steps(None, scale_b)
         held = {}
         if self.project is not None and raw:
             saved = [p.detach().clone() for p, _ in raw]
@@ -235,41 +237,54 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             for (p, _), mv in zip(raw, moves):
                 p.sub_(mv)
             self.project()
-            for (p, _), q0, mv in zip(raw, saved, moves):
-                undone = (p - (q0 - mv)).abs()
-                h = (undone > 0.5 * mv.abs()) & (mv != 0)
-                if bool(h.any()):
-                    held[id(p)] = h
-            for (p, _), q0 in zip(raw, saved):
-                p.copy_(q0)
-        steps = raw
+            # the test runs on all coordinates at once, flattened per item
+            flat = [torch.cat([t.reshape(B, -1) for t in ts], -1) for ts in
+                    ([p for p, _ in raw], saved, moves)]
+            after, q0, mv = flat
+            h_all = ((after - (q0 - mv)).abs() > 0.5 * mv.abs()) & (mv != 0)
+            if bool(h_all.any()):
+                k = 0
+                for p, _ in raw:
+                    n = p[0].numel()
+                    h = h_all[:, k:k + n]
+                    k += n
+                    if bool(h.any()):
+                        held[id(p)] = h.reshape(p.shape)
+            for (p, _), q in zip(raw, saved):
+                p.copy_(q)
         if held:
-            steps = [ps for g in self.param_groups for ps in self._group_steps(g, held)]
-        return steps, self._decrement(steps, held, B, scale_b), held
+            return (*self._all_steps(held, scale_b), held)
+        return raw, dec, held
 
-    def _decrement(self, steps, held: dict[int, Tensor], B: int, like: Tensor) -> Tensor:
-        dec = torch.zeros(B, dtype=like.dtype, device=like.device)
-        for p, st in steps:
-            term = self.state[p]["g0"] * st
-            if id(p) in held:
-                term = term.masked_fill(held[id(p)], 0.0)
-            dec = dec + term.reshape(B, -1).sum(-1).to(dec.dtype)
-        return dec
+    def _all_steps(self, held: dict[int, Tensor] | None, like: Tensor) -> tuple[list[tuple[Tensor, Tensor]], Tensor]:
+        """The steps of every group and the decrement ``(B,)`` summed over the groups."""
+        steps = []
+        dec = torch.zeros(like.shape[0], dtype=like.dtype, device=like.device)
+        for g in self.param_groups:
+            st, d = self._group_steps(g, held)
+            steps += st
+            if d is not None:
+                dec = dec + d.to(dec.dtype)
+        return steps, dec
 
-    def _group_steps(self, g: dict, held: dict[int, Tensor] | None = None) -> list[tuple[Tensor, Tensor]]:
-        """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping).
+    def _group_steps(self, g: dict, held: dict[int, Tensor] | None = None
+                     ) -> tuple[list[tuple[Tensor, Tensor]], Tensor | None]:
+        """``D^-1 grad`` for each parameter of a group (diagonal or per-item matrix damping),
+        and the group's share ``(B,)`` of the decrement ``g^T D^-1 g`` over the coordinates
+        not held (None for a group without gradients).
 
         ``held`` maps ``id(p)`` to a bool mask of coordinates decoupled from
         the rest of a matrix damping (their rows and columns are cut, their
-        diagonal kept).
+        diagonal kept) and left out of the decrement.
         """
         ps = [p for p in g["params"] if p.requires_grad and self.state[p].get("g0") is not None]
         if not ps:
-            return []
+            return [], None
         D = g["damping"]
+        B = ps[0].shape[0]
         if g.get("matrix", False) and isinstance(D, Tensor):
-            B = ps[0].shape[0]
             flat = torch.cat([self.state[p]["g0"].reshape(B, -1) for p in ps], -1)
+            cut = None
             if held and any(id(p) in held for p in ps):
                 cut = torch.cat([held.get(id(p), torch.zeros_like(p, dtype=torch.bool)).reshape(B, -1)
                                  for p in ps], -1)
@@ -280,13 +295,23 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             if bool((info != 0).any()):
                 raise ValueError("damping: expected symmetric positive definite (B, P, P) matrices")
             step = torch.cholesky_solve(flat.unsqueeze(-1), L).squeeze(-1)
+            term = flat * step
+            dec = (term if cut is None else term.masked_fill(cut, 0.0)).sum(-1)
             out, k = [], 0
             for p in ps:
                 n = p[0].numel()
                 out.append((p, step[:, k:k + n].reshape(p.shape)))
                 k += n
-            return out
-        return [(p, self.state[p]["g0"] / torch.as_tensor(D, dtype=p.dtype, device=p.device)) for p in ps]
+            return out, dec
+        out = [(p, self.state[p]["g0"] / torch.as_tensor(D, dtype=p.dtype, device=p.device)) for p in ps]
+        dec = None
+        for p, st in out:
+            term = self.state[p]["g0"] * st
+            if held and id(p) in held:
+                term = term.masked_fill(held[id(p)], 0.0)
+            d = term.reshape(B, -1).sum(-1)
+            dec = d if dec is None else dec + d
+        return out, dec
 
     def _as_batch(self, e: Tensor) -> Tensor:
         if not isinstance(e, Tensor):

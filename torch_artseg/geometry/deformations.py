@@ -35,22 +35,26 @@ def _series_cut(dtype: torch.dtype) -> float:
 
 def safe_sinc(theta: Tensor) -> Tensor:
     """``sin(theta) / theta`` with value 1 and exact finite gradients at 0."""
-    small = theta.abs() < _series_cut(theta.dtype)
-    t = torch.where(small, torch.ones_like(theta), theta)
-    t2 = theta * theta
-    series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-    return torch.where(small, series, torch.sin(t) / t)
+    return _sinc_versinc(theta)[0]
 
 
 def safe_versinc(theta: Tensor) -> Tensor:
     """``(1 - cos(theta)) / theta`` with value 0 and exact finite gradients at 0."""
+    return _sinc_versinc(theta)[1]
+
+
+def _sinc_versinc(theta: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`safe_sinc` and :func:`safe_versinc` of the same angles, sharing their work:
+    below the series cut, their Taylor series; above it, ``sin t / t`` and
+    ``2 sin^2(t / 2) / t`` (``1 - cos t`` without cancellation for small t)."""
     small = theta.abs() < _series_cut(theta.dtype)
-    t = torch.where(small, torch.ones_like(theta), theta)
+    t = theta.masked_fill(small, 1.0)
     t2 = theta * theta
-    series = theta / 2.0 - theta * t2 / 24.0 + theta * t2 * t2 / 720.0
+    t4 = t2 * t2
+    sinc = torch.where(small, 1.0 - t2 / 6.0 + t4 / 120.0, torch.sin(t) / t)
     half = torch.sin(0.5 * t)
-    # 1 - cos t = 2 sin^2(t/2): no cancellation for small t
-    return torch.where(small, series, 2.0 * half * half / t)
+    versinc = torch.where(small, theta / 2.0 - theta * t2 / 24.0 + theta * t2 * t2 / 720.0, 2.0 * half * half / t)
+    return sinc, versinc
 
 
 def _check_points(points: Tensor) -> None:
@@ -96,8 +100,15 @@ def taper(points: Tensor, t: Tensor, half_length: Tensor) -> Tensor:
     _check_points(points)
     _check_batch_params(points, {"t": t, "half_length": half_length})
     check_positive(half_length, "half_length")
+    return _taper(points, t, half_length)
+
+
+def _taper(points: Tensor, t: Tensor, half_length: Tensor) -> Tensor:
+    """:func:`taper` without the input checks."""
     y = points[..., 1]
     scale = 1.0 + t.unsqueeze(-1) * y / half_length.unsqueeze(-1)
+    if points.shape[-1] == 2:
+        return torch.stack([points[..., 0] * scale, y], dim=-1)
     out = points * scale.unsqueeze(-1)
     return torch.cat([out[..., :1], points[..., 1:2], out[..., 2:]], dim=-1)
 
@@ -133,14 +144,15 @@ def _bend(points: Tensor, k: Tensor, y0: Tensor, ymin: Tensor, ymax: Tensor) -> 
     s = yh - y0
     theta = k * s
     sn = torch.sin(theta)
-    vs = safe_versinc(theta)
+    sc, vs = _sinc_versinc(theta)
     cm1 = -theta * vs  # cos(theta) - 1, accurate for small theta
     rest = y - yh
     # written as point + displacement (y0 + s = yh, yh + rest = y), so that the
     # map is bitwise the identity at k = 0: every displacement term is then 0
     big_x = x + (cm1 * x + s * vs + sn * rest)
-    big_y = y + (-sn * x + s * (safe_sinc(theta) - 1.0) + cm1 * rest)
-    return torch.cat([torch.stack([big_x, big_y], dim=-1), points[..., 2:]], dim=-1)
+    big_y = y + (-sn * x + s * (sc - 1.0) + cm1 * rest)
+    xy = torch.stack([big_x, big_y], dim=-1)
+    return xy if points.shape[-1] == 2 else torch.cat([xy, points[..., 2:]], dim=-1)
 
 
 def check_bending_params(b0: Tensor, b1: Tensor, b2: Tensor) -> None:

@@ -11,6 +11,8 @@ Conventions (used throughout the package):
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -40,13 +42,17 @@ def signed_power(x: Tensor, eps: Tensor | float) -> Tensor:
         with respect to ``x`` and ``eps`` are finite everywhere.
     """
     check_floating(x, "x")
-    eps = torch.as_tensor(eps, dtype=x.dtype, device=x.device)
+    return _signed_power(x, torch.as_tensor(eps, dtype=x.dtype, device=x.device))
+
+
+def _signed_power(x: Tensor, eps: Tensor) -> Tensor:
+    """:func:`signed_power` without the input checks (``eps`` a tensor like ``x``)."""
     k = _knee(x.dtype)
     ax = x.abs()
     big = ax >= k
-    safe = torch.where(big, ax, torch.ones_like(ax))
-    outer = torch.sign(x) * torch.exp(eps * torch.log(safe))
-    inner = x * torch.exp((eps - 1.0) * torch.log(torch.as_tensor(k, dtype=x.dtype, device=x.device)))
+    # below the knee the outer branch is discarded: any finite value will do there
+    outer = torch.sign(x) * torch.exp(eps * torch.log(ax.clamp_min(k)))
+    inner = x * torch.exp((eps - 1.0) * math.log(k))
     return torch.where(big, outer, inner)
 
 
@@ -63,9 +69,14 @@ def superellipse(u: Tensor, a0: Tensor, a1: Tensor, a2: Tensor, eps: Tensor) -> 
         ``(..., N, 2)`` points in the model frame.
     """
     check_floating(u, "u")
+    return _superellipse(u, a0, a1, a2, eps)
+
+
+def _superellipse(u: Tensor, a0: Tensor, a1: Tensor, a2: Tensor, eps: Tensor) -> Tensor:
+    """:func:`superellipse` without the input checks."""
     a0, a1, a2, e = (t.unsqueeze(-1) for t in (a0, a1, a2, eps))
-    x = a0 * a1 * signed_power(torch.cos(u), e)
-    y = a0 * a2 * signed_power(torch.sin(u), e)
+    x = a0 * a1 * _signed_power(torch.cos(u), e)
+    y = a0 * a2 * _signed_power(torch.sin(u), e)
     return torch.stack([x, y], dim=-1)
 
 

@@ -28,8 +28,8 @@ from torch import Tensor, nn
 
 from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
 from .._ops import rotate, sqnorm
-from ..geometry.deformations import bending_zone, check_bending_params, piecewise_bend, taper
-from ..geometry.primitives import signed_power, superellipse, superquadric
+from ..geometry.deformations import _bend, _taper, bending_zone, check_bending_params, piecewise_bend, taper
+from ..geometry.primitives import _superellipse, signed_power, superellipse, superquadric
 from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
 from .fem import ContourFEM, GridFEM
 
@@ -218,11 +218,15 @@ def validate_params(p: PartParams) -> None:
 
 def part_primitive(p: PartParams, u: Tensor) -> Tensor:
     """Undeformed primitive points ``e(u)`` in the model frame, ``(B, N, d)``."""
+    return _primitive(p, u, checked=True)
+
+
+def _primitive(p: PartParams, u: Tensor, *, checked: bool) -> Tensor:
     s = p.shape
     B = s.a0.shape[0]
     if p.dim == 2:
         uu = u.expand(B, *u.shape[-1:]) if u.dim() == 1 else u
-        return superellipse(uu, s.a0, s.a1, s.a2, s.eps)
+        return (superellipse if checked else _superellipse)(uu, s.a0, s.a1, s.a2, s.eps)
     uv = u.expand(B, *u.shape[-2:]) if u.dim() == 2 else u
     return superquadric(uv[..., 0], uv[..., 1], s.a0, s.a1, s.a2, s.a3, s.eps[..., 0], s.eps[..., 1])
 
@@ -255,10 +259,21 @@ def part_points(p: PartParams, u: Tensor, *, fem: ContourFEM | GridFEM | None = 
     """
     if frame not in ("world", "model"):
         raise ValueError(f"frame: expected 'world' or 'model', got {frame!r}")
-    e = part_primitive(p, u)
+    return _part_points(p, u, fem, frame, checked=True)
+
+
+def _part_points(p: PartParams, u: Tensor, fem: ContourFEM | GridFEM | None, frame: str, *,
+                 checked: bool) -> Tensor:
+    """:func:`part_points`; ``checked=False`` skips the geometry functions' input checks
+    (for parameters kept valid by their owner, e.g. a :class:`PartModel` in a fit)."""
+    e = _primitive(p, u, checked=checked)
     g = p.deformation
-    s = taper(e, g.taper, p.half_length())
-    s = piecewise_bend(s, g.b0, g.b1, g.b2)
+    if checked:
+        s = taper(e, g.taper, p.half_length())
+        s = piecewise_bend(s, g.b0, g.b1, g.b2)
+    else:
+        s = _taper(e, g.taper, p.half_length())
+        s = _bend(s, g.b0, 0.5 * (g.b1 + g.b2), g.b1, g.b2)
     d = _local(p, u, fem)
     if d is not None:
         s = s + d
@@ -453,8 +468,12 @@ class PartModel(nn.Module):
 
     # -- evaluation ----------------------------------------------------------
     def forward(self, u: Tensor) -> Tensor:
-        """World points ``(B, N, d)`` at model coordinates ``u`` (see :func:`part_points`)."""
-        return part_points(self.params, u, fem=self.fem)
+        """World points ``(B, N, d)`` at model coordinates ``u`` (see :func:`part_points`).
+
+        The parameters are not checked again here: the module keeps them valid
+        (:meth:`set_params` validates, :meth:`project_` keeps them in range)."""
+        check_floating(u, "u")
+        return _part_points(self.params, u, self.fem, "world", checked=False)
 
     def sample(self, n: int | tuple[int, int] = 128, *, with_normals: bool = True,
                even: bool = False) -> SampledModel:

@@ -39,7 +39,7 @@ from .._checks import check_finite, check_floating, check_shape
 from ..fitting.correspondence import closest_points
 from ..fitting.fit import FitOptions, fit_model, init_from_moments
 from ..fitting.fuzzy import fuzzy_weights
-from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
+from ..geometry.deformations import _sinc_versinc, piecewise_bend
 from ..geometry.rotations import matrix_to_angle, wrap_angle
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params, contour_u_even,
                            part_primitive,
@@ -340,21 +340,29 @@ def _frame_of(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
     the zone maps ``p -> M (p - (0, b)) + t`` with ``M = [[cos th, sin th], [-sin th, cos th]]``,
     ``th = b0 (b - y0)``, ``t = ((1 - cos th)/b0, y0 + sin th / b0)``.
     """
-    R, c = params.rotation_matrix(), params.pose.translation
     if side == 0:
-        return R, c
+        return params.rotation_matrix(), params.pose.translation
+    return _frames_of(params, (side,))[side]
+
+
+def _frames_of(params: PartParams, sides) -> dict[int, tuple[Tensor, Tensor]]:
+    """:func:`_frame_of` for several end zones ``sides`` (each -1 or +1) of the same
+    parts, computed together: ``{side: (R (B, 2, 2), c (B, 2))}``."""
+    sides = tuple(sides)
+    R, c = params.rotation_matrix(), params.pose.translation
     g = params.deformation
-    b = g.b1 if side < 0 else g.b2
+    b = torch.stack([g.b1 if side < 0 else g.b2 for side in sides])  # (S, B)
     y0 = 0.5 * (g.b1 + g.b2)
     sarm = b - y0
     th = g.b0 * sarm
     co, si = torch.cos(th), torch.sin(th)
-    M = torch.stack([torch.stack([co, si], -1), torch.stack([-si, co], -1)], -2)
-    t = torch.stack([sarm * safe_versinc(th), y0 + sarm * safe_sinc(th)], -1)
+    M = torch.stack([torch.stack([co, si], -1), torch.stack([-si, co], -1)], -2)  # (S, B, 2, 2)
+    sc, vs = _sinc_versinc(th)
+    t = torch.stack([sarm * vs, y0 + sarm * sc], -1)
     off = t - M[..., :, 1] * b.unsqueeze(-1)
     Re = R @ M
     ce = c + (R @ off.unsqueeze(-1)).squeeze(-1)
-    return Re, ce
+    return {side: (Re[k], ce[k]) for k, side in enumerate(sides)}
 
 
 def _rotation_spread(R0: Tensor, R1: Tensor, mask: Tensor | None = None) -> float:
@@ -444,6 +452,7 @@ class ArticulatedTracker:
             sel[ia] += 1.0
             sel[ib] += 1.0
             pairs.append((j, ia, ib, sel, torch.minimum(k[ia], k[ib])))
+        sides = sorted({side for j in est for side in (j.side_a, j.side_b)})
 
         def energy(model: PartModel) -> Tensor:
             hl = (model.a0 * model.a2).detach()
@@ -451,12 +460,9 @@ class ArticulatedTracker:
             e = 0.5 * kb * (hl * theta).square()
             if not pairs:
                 return e
-            params = model.params
-            frames = {}  # the parts' end-zone frames, per side, computed once
+            # the parts' end-zone frames, per side, computed once
+            frames = _frames_of(model.params, sides)
             for j, ia, ib, sel, kj in pairs:
-                for side in (j.side_a, j.side_b):
-                    if side not in frames:
-                        frames[side] = _frame_of(params, side)
                 Ra, ca = frames[j.side_a]
                 Rb, cb = frames[j.side_b]
                 xa = ca[ia] + Ra[ia] @ j.p_a
@@ -592,12 +598,12 @@ class ArticulatedTracker:
         weights = torch.nn.functional.one_hot(sd.argmin(0), K).T.to(points.dtype)
         index = {pid: i for i, pid in enumerate(ids)}
         corr = None
-        for j in self.joints:
-            if j.a not in index or j.b not in index:
-                continue
+        joints = [j for j in self.joints if j.a in index and j.b in index]
+        frames = _frames_of(p, sorted({side for j in joints for side in (j.side_a, j.side_b)})) if joints else {}
+        for j in joints:
             ia, ib = index[j.a], index[j.b]
-            Ra, ca = _frame_of(p, j.side_a)
-            Rb, cb = _frame_of(p, j.side_b)
+            Ra, ca = frames[j.side_a]
+            Rb, cb = frames[j.side_b]
             xj = 0.5 * (ca[ia] + Ra[ia] @ j.p_a + cb[ib] + Rb[ib] @ j.p_b)
             r = (1.0 + o.overlap) * float(torch.minimum(hw[ia], hw[ib]))
             orphan = (points - xj).norm(dim=-1) < r

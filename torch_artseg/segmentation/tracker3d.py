@@ -74,7 +74,7 @@ from .._checks import check_finite, check_floating, check_shape
 from ..fitting.correspondence import closest_points
 from ..fitting.fit import FitOptions, fit_model, init_from_moments
 from ..fitting.fuzzy import fuzzy_weights
-from ..geometry.deformations import piecewise_bend, safe_sinc, safe_versinc
+from ..geometry.deformations import _sinc_versinc, piecewise_bend
 from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params
 from ..tracking.ekf import GaussianState, ekf_update
@@ -184,7 +184,8 @@ def zone_frame(params: PartParams, side: int = 0) -> tuple[Tensor, Tensor]:
     zero, one = torch.zeros_like(co), torch.ones_like(co)
     M = torch.stack([torch.stack([co, si, zero], -1), torch.stack([-si, co, zero], -1),
                      torch.stack([zero, zero, one], -1)], -2)
-    t = torch.stack([sarm * safe_versinc(th), y0 + sarm * safe_sinc(th), zero], -1)
+    sc, vs = _sinc_versinc(th)
+    t = torch.stack([sarm * vs, y0 + sarm * sc, zero], -1)
     off = t - M[..., :, 1] * b.unsqueeze(-1)
     return R @ M, c + (R @ off.unsqueeze(-1)).squeeze(-1)
 
