@@ -318,3 +318,46 @@ def test_fit_part_3d_superquadric_points():
     for name, want in (("a1", 8.0), ("a2", 30.0), ("a3", 5.0)):
         assert abs(float(getattr(res.params.shape, name)) - want) < 0.05 * want, name
     assert float(res.rms) < 0.6
+
+
+def test_samples_u_given_equals_default_and_is_checked():
+    """fit_model with the samples' coordinates passed in (as the tracker does, having them
+    already) gives the fit it computes by default; wrong shapes and dtypes are refused."""
+    from torch_artseg.fitting.fit import FitOptions, fit_model
+    from torch_artseg.models.part import contour_u_even
+
+    p = _true_params(2, seed=21)
+    data = _contours(p, 150, sigma_rel=0.01, seed=22)
+    start = fit_part(data, max_iter=2).params
+    opts = FitOptions(max_iter=6)
+    a = fit_model(PartModel.from_params(start), data, options=opts)
+    u = contour_u_even(start.shape, opts.n_samples)
+    b = fit_model(PartModel.from_params(start), data, options=opts, samples_u=u)
+    for x, y in zip(_flat(a.params), _flat(b.params)):
+        assert torch.equal(x, y)
+    assert torch.equal(a.rms, b.rms) and torch.equal(a.energy, b.energy)
+    with pytest.raises(ValueError, match="samples_u"):
+        fit_model(PartModel.from_params(start), data, options=opts, samples_u=u[:, :-1])
+    with pytest.raises(TypeError, match="samples_u"):
+        fit_model(PartModel.from_params(start), data, options=opts, samples_u=u.float())
+
+
+def test_result_energy_and_rms_are_those_of_the_returned_parameters():
+    """The result's energy and rms (taken from the last accepted step) equal a fresh
+    evaluation of the returned parameters with the same correspondences' rule."""
+    from torch_artseg.fitting.fit import init_from_moments
+    from torch_artseg.fitting.forces import data_energy
+    from torch_artseg.models.part import contour_u_even
+
+    p = _true_params(2, seed=23)
+    data = _contours(p, 150, sigma_rel=0.01, seed=24)
+    res = fit_part(data, max_iter=8)
+    # the fit samples its models at coordinates even in arc length on the starting shape
+    u = contour_u_even(init_from_moments(data).shape, 192)
+    with torch.no_grad():
+        samples = PartModel.from_params(res.params)(u)
+    # rms: distance to the closed polyline of the model's samples, vertex-seeded as in the fit
+    corr = closest_points(data, samples, search="vertex")
+    torch.testing.assert_close(res.rms, corr.sq_dist.mean(-1).sqrt(), rtol=1e-9, atol=1e-12)
+    e = data_energy(data, samples, index=corr.index)
+    torch.testing.assert_close(res.energy, e, rtol=1e-9, atol=1e-12)

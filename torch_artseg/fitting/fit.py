@@ -22,7 +22,7 @@ from typing import Callable, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_floating, check_shape
+from .._checks import check_finite, check_floating, check_same_device_dtype, check_shape
 from .._ops import sqnorm
 from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape, _map, _part_points, contour_u_even)
@@ -209,7 +209,7 @@ def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str], items: 
         base = base.select(items)
     B = base.pose.translation.shape[0]
     hl = base.half_length()
-    sizes = [getattr(model, name)[0].numel() for name in names]
+    sizes = [math.prod(getattr(model, name).shape[1:]) for name in names]
     P = sum(sizes)
     # P moved copies and the base, parameter-major (copy k is items k B .. k B + B - 1),
     # the base last: every parameter repeated P + 1 times, then copy k's coordinate moved
@@ -336,7 +336,7 @@ def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = 
 def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,
               local: bool = False, options: FitOptions = FitOptions(), log: bool = False,
               extra_energy: Callable[[PartModel], Tensor] | None = None,
-              fixed: dict[str, Tensor] | None = None) -> FitResult:
+              fixed: dict[str, Tensor] | None = None, samples_u: Tensor | None = None) -> FitResult:
     """Fit an existing (warm-started) model batch to data in place.
 
     Args:
@@ -350,6 +350,9 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             minimised together with the data and deformation energies.
         fixed: optional ``{parameter name: (B,) bool}``: items whose named global
             parameter is held at its current value (e.g. the shape of a rigid part).
+        samples_u: optional model coordinates of the model samples, 2D only: ``(B,
+            n_samples)`` (default: :func:`~torch_artseg.models.part.contour_u_even` of
+            the model's starting shape, computed here; a caller that has it passes it).
 
     Returns:
         :class:`FitResult`.
@@ -384,7 +387,14 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     n_data = w.sum(-1).clamp_min(1.0)
     hist = FitHistory() if log else None
     o = options
-    u_s = _samples_u(model, o.n_samples)
+    if samples_u is None:
+        u_s = _samples_u(model, o.n_samples)
+    else:
+        if model.dim != 2:
+            raise ValueError("samples_u: only for 2D models (3D models sample their (u, v) grid)")
+        check_shape(samples_u, (model.batch_size, ns), "samples_u")
+        check_same_device_dtype(points, {"samples_u": samples_u}, "points")
+        u_s = samples_u
     closed = model.dim == 2
     w0, w1 = o.stiffness
     def_scale = n_data / (2 * math.pi)
@@ -434,14 +444,14 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
 
         # the damping floor's power of the half-length, per flat coordinate of the global group
         floor_power = torch.tensor([2 - 2 * _LENGTH_POWER.get(n, 0) for n in glob
-                                    for _ in range(getattr(model, n)[0].numel())],
+                                    for _ in range(math.prod(getattr(model, n).shape[1:]))],
                                    dtype=points.dtype, device=points.device)
         # flat indices (per item) of held parameters in the global group
         hold = None
         if fixed:
             cols, k = [], 0
             for n in glob:
-                size = getattr(model, n)[0].numel()
+                size = math.prod(getattr(model, n).shape[1:])
                 f = fixed.get(n)
                 f = torch.zeros(B, dtype=torch.bool, device=points.device) if f is None else f
                 cols.append(f.reshape(B, 1).expand(B, size))

@@ -11,6 +11,7 @@ is undone for that item and its ``dt`` halved, an accepted step grows ``dt``.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
@@ -245,7 +246,7 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             if bool(h_all.any()):
                 k = 0
                 for p, _ in raw:
-                    n = p[0].numel()
+                    n = math.prod(p.shape[1:])
                     h = h_all[:, k:k + n]
                     k += n
                     if bool(h.any()):
@@ -299,8 +300,8 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             dec = (term if cut is None else term.masked_fill(cut, 0.0)).sum(-1)
             out, k = [], 0
             for p in ps:
-                n = p[0].numel()
-                out.append((p, step[:, k:k + n].reshape(p.shape)))
+                n = math.prod(p.shape[1:])
+                out.append((p, step[:, k] if p.dim() == 1 else step[:, k:k + n].reshape(p.shape)))
                 k += n
             return out, dec
         out = [(p, self.state[p]["g0"] / torch.as_tensor(D, dtype=p.dtype, device=p.device)) for p in ps]

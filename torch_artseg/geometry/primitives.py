@@ -74,10 +74,10 @@ def superellipse(u: Tensor, a0: Tensor, a1: Tensor, a2: Tensor, eps: Tensor) -> 
 
 def _superellipse(u: Tensor, a0: Tensor, a1: Tensor, a2: Tensor, eps: Tensor) -> Tensor:
     """:func:`superellipse` without the input checks."""
-    a0, a1, a2, e = (t.unsqueeze(-1) for t in (a0, a1, a2, eps))
-    x = a0 * a1 * _signed_power(torch.cos(u), e)
-    y = a0 * a2 * _signed_power(torch.sin(u), e)
-    return torch.stack([x, y], dim=-1)
+    # both coordinates' signed powers in one call: (..., N, 2) against (..., 1, 1)
+    cs = torch.stack([torch.cos(u), torch.sin(u)], dim=-1)
+    axes = torch.stack([a0 * a1, a0 * a2], dim=-1).unsqueeze(-2)
+    return axes * _signed_power(cs, eps.unsqueeze(-1).unsqueeze(-1))
 
 
 def superellipse_tangent(u: Tensor, a0: Tensor, a1: Tensor, a2: Tensor, eps: Tensor) -> Tensor:

@@ -474,13 +474,17 @@ class ArticulatedTracker:
         return energy
 
     def _fit(self, points: Tensor, init: PartParams, ids: list[int],
-             accept: Tensor | None = None, *, occluded: bool = False) -> tuple[PartModel, Tensor, Tensor]:
+             accept: Tensor | None = None, *, occluded: bool = False,
+             u_s: Tensor | None = None) -> tuple[PartModel, Tensor, Tensor]:
+        """Fit the parts ``ids`` (starting from ``init``) to the frame's contour; ``u_s``:
+        their outline samples' model coordinates on ``init`` when already known."""
         o = self.options
         K = init.pose.translation.shape[0]
         N = points.shape[0]
         data = points.unsqueeze(0).expand(K, N, 2)
         model = PartModel.from_params(init, n_nodes=None, max_squareness=o.max_squareness)
-        u_s = contour_u_even(init.shape, o.n_samples)
+        if u_s is None:
+            u_s = contour_u_even(init.shape, o.n_samples)
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
                            robust_scale=o.robust_scale)
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
@@ -505,7 +509,8 @@ class ArticulatedTracker:
                                 for n in ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")}
                         fixed = held
             extra = self._prior_energy(ids, weights.sum(-1), occluded=occluded)
-            fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed)
+            fit_model(model, data, weights=weights, options=fopts, extra_energy=extra, fixed=fixed,
+                      samples_u=u_s)
         with torch.no_grad():
             samples = model(u_s)
             corr = closest_points(data, samples, search="vertex")
@@ -515,7 +520,7 @@ class ArticulatedTracker:
                 weights = weights * accept.to(weights.dtype)
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
         if o.section_guard is not None and self._guard_sections(ids, rms):
-            return self._fit(points, init, ids, accept, occluded=occluded)
+            return self._fit(points, init, ids, accept, occluded=occluded, u_s=u_s)
         return model, weights, rms
 
     def _guard_sections(self, ids: list[int], rms: Tensor) -> bool:
@@ -653,8 +658,9 @@ class ArticulatedTracker:
             occluded = not allow_split
         init, cov = self._predict()
         ids = [p.id for p in self.parts]
-        accept = self._gate(points, init, cov)
-        model, weights, rms = self._fit(points, init, ids, accept=accept, occluded=bool(occluded))
+        u_s = contour_u_even(init.shape, self.options.n_samples)  # shared by the gate and the fit
+        accept = self._gate(points, init, cov, u_s)
+        model, weights, rms = self._fit(points, init, ids, accept=accept, occluded=bool(occluded), u_s=u_s)
         self._store(model, rms)
         self._pin_coasting()
         self._filter(init)
@@ -761,14 +767,14 @@ class ArticulatedTracker:
             covs.append(st.P[:3, :3])
         return cat_params(preds), covs
 
-    def _gate(self, points: Tensor, init: PartParams, covs: list) -> Tensor | None:
+    def _gate(self, points: Tensor, init: PartParams, covs: list, u_s: Tensor) -> Tensor | None:
         """``(K, N)`` bool: data inside each part's chi-square gate around its predicted
-        contour (the search region). None when gating is off or nothing is predicted."""
+        contour (the search region; ``u_s (K, n_samples)`` its samples' model coordinates).
+        None when gating is off or nothing is predicted."""
         o = self.options
         if o.gate_prob is None or all(c is None for c in covs):
             return None
         K = len(covs)
-        u_s = contour_u_even(init.shape, o.n_samples)
         with torch.no_grad():
             samples = part_points(init, u_s)
             corr = closest_points(points.unsqueeze(0).expand(K, -1, -1), samples, search="vertex")
