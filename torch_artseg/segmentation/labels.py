@@ -3,9 +3,13 @@
 Each part is a (bent) capsule around its centreline: the model's y axis through
 its global deformations, from its free end(s) to the joint(s) it shares with
 its neighbours (the overlap past a joint that the models keep for fitting is
-cut at the joint). An object pixel belongs to the part of smallest signed
-distance ``|p - axis| - half_width`` (in half-widths), so the boundary between
-two parts is the bisector at their joint.
+cut at the joint), of the model's half-width, tapered along the axis like the
+model. An object pixel belongs to the part of smallest signed distance
+``|p - axis| - w`` in pixels (``w`` the half-width at the axis point nearest to
+``p``): the part whose surface is nearest, as a renderer that draws each link's
+own shape labels its pixels. For two parts of equal widths the boundary at their
+joint is the bisector. (Before session 12 the distance was measured in each
+part's half-widths, which gave the thinner of two unequal parts too few pixels.)
 """
 
 from __future__ import annotations
@@ -19,18 +23,31 @@ __all__ = ["AxisSegment", "label_pixels", "capsules"]
 
 class AxisSegment(NamedTuple):
     """A part's capsule: centreline from ``start (2,)`` to ``end (2,)`` through the optional
-    interior vertices ``inner (K, 2)`` (x, y pixels), and ``half_width`` pixels."""
+    interior vertices ``inner (K, 2)`` (x, y pixels), and ``half_width`` pixels; optional
+    ``widths (K + 2,)``: the half-width at each centreline vertex (a tapered part; linear
+    in between), else ``half_width`` everywhere."""
 
     part: int
     start: np.ndarray
     end: np.ndarray
     half_width: float
     inner: np.ndarray | None = None
+    widths: np.ndarray | None = None
 
     def vertices(self) -> np.ndarray:
         """``(K + 2, 2)`` the centreline polyline."""
         mid = np.zeros((0, 2)) if self.inner is None else np.asarray(self.inner, float).reshape(-1, 2)
         return np.concatenate([np.asarray(self.start, float)[None], mid, np.asarray(self.end, float)[None]])
+
+    def vertex_widths(self) -> np.ndarray:
+        """``(K + 2,)`` the half-width at each centreline vertex."""
+        n = 2 if self.inner is None else 2 + np.asarray(self.inner).reshape(-1, 2).shape[0]
+        if self.widths is None:
+            return np.full(n, float(self.half_width))
+        w = np.asarray(self.widths, float).reshape(-1)
+        if w.shape[0] != n:
+            raise ValueError(f"widths: expected {n} half-widths (one per centreline vertex), got {w.shape[0]}")
+        return w
 
 
 def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: float = 1.0,
@@ -40,8 +57,9 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     Args:
         mask: the silhouette (it may include an occluder's pixels).
         segments: the parts' capsules.
-        margin: mask pixels farther than ``margin`` half-widths outside every capsule
-            belong to no part (an occluder, a shadow) and get 0 (default 1.0).
+        margin: a part cannot take a pixel farther than ``margin`` of its half-widths
+            outside its capsule; mask pixels that no part can take belong to none (an
+            occluder, a shadow) and get 0 (default 1.0).
         fill: also label the pixels inside a capsule that the mask misses (a
             low-contrast edge the silhouette lost); leave False where the mask was
             cut by an occluder, whose pixels must stay 0 (default False).
@@ -76,15 +94,13 @@ def label_pixels(mask: np.ndarray, segments: Sequence[AxisSegment], *, margin: f
     lab = np.zeros(len(p), dtype=np.uint8)
     px, py = p[:, 0], p[:, 1]
     for s in segments:
-        v = s.vertices()
-        dist2 = np.full(len(p), np.inf)
-        for a, b in zip(v[:-1], v[1:]):
-            np.minimum(dist2, _segment_dist2(px, py, a, b), out=dist2)
-        d = (np.sqrt(dist2) - float(s.half_width)) / max(float(s.half_width), 1e-12)  # in half-widths
-        better = d < best
-        best[better] = d[better]
+        v, r = s.vertices(), s.vertex_widths()
+        sd = np.full(len(p), np.inf)
+        for k in range(len(v) - 1):
+            np.minimum(sd, _segment_sd(px, py, v[k], v[k + 1], r[k], r[k + 1]), out=sd)
+        better = sd < best
+        best[better] = sd[better]
         lab[better] = int(s.part)
-    lab[best > margin] = 0
     if fill:
         lab[~inside_mask & (best > 0.0)] = 0  # outside the mask: only the capsules' interior
     out[ys, xs] = lab
@@ -100,19 +116,21 @@ def _capsule_bounds(segments: Sequence[AxisSegment], lo: np.ndarray, hi: np.ndar
     return lo, hi
 
 
-def _segment_dist2(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Squared distance of the points ``(px, py)`` (broadcasting arrays) to the segment ``a b``."""
+def _segment_sd(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray, ra: float, rb: float) -> np.ndarray:
+    """Signed distance (px) of the points ``(px, py)`` (broadcasting arrays) to the capsule
+    around the segment ``a b`` of half-widths ``ra`` at ``a`` and ``rb`` at ``b``: the
+    distance to the nearest point of the segment minus the half-width there."""
     abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
     qx, qy = px - float(a[0]), py - float(a[1])
     t = np.clip((qx * abx + qy * aby) * (1.0 / max(abx * abx + aby * aby, 1e-12)), 0.0, 1.0)
     dx, dy = qx - t * abx, qy - t * aby
-    return dx * dx + dy * dy
+    return np.sqrt(dx * dx + dy * dy) - (ra + t * (rb - ra))
 
 
 def _label_windows(m: np.ndarray, segments: Sequence[AxisSegment], margin: float, fill: bool,
                    out: np.ndarray) -> np.ndarray:
-    """:func:`label_pixels` for a finite margin: a pixel farther than ``(1 + margin)``
-    half-widths from a capsule's axis cannot take its label, so each axis segment is
+    """:func:`label_pixels` for a finite margin: a pixel farther than ``margin``
+    half-widths outside a capsule cannot take its label, so each axis segment is
     measured only in its own window of the image (the labels are the same)."""
     h, w = m.shape
     ys, xs = np.nonzero(m)
@@ -129,11 +147,12 @@ def _label_windows(m: np.ndarray, segments: Sequence[AxisSegment], margin: float
     best = np.full((y1 - y0 + 1, x1 - x0 + 1), np.inf)
     lab = np.zeros(best.shape, dtype=np.uint8)
     for s in segments:
-        v = s.vertices()
+        v, r = s.vertices(), s.vertex_widths()
         hw = float(s.half_width)
-        reach = (1.0 + margin) * hw + 1.0
-        dist2 = np.full(best.shape, np.inf)
-        for a, b in zip(v[:-1], v[1:]):
+        reach = margin * hw + float(r.max()) + 1.0
+        sd = np.full(best.shape, np.inf)
+        for k in range(len(v) - 1):
+            a, b = v[k], v[k + 1]
             wx0 = max(int(np.floor(min(a[0], b[0]) - reach)) - x0, 0)
             wx1 = min(int(np.ceil(max(a[0], b[0]) + reach)) - x0 + 1, best.shape[1])
             wy0 = max(int(np.floor(min(a[1], b[1]) - reach)) - y0, 0)
@@ -141,12 +160,11 @@ def _label_windows(m: np.ndarray, segments: Sequence[AxisSegment], margin: float
             if wx0 >= wx1 or wy0 >= wy1:
                 continue
             win = (slice(wy0, wy1), slice(wx0, wx1))
-            np.minimum(dist2[win], _segment_dist2(gx[:, wx0:wx1], gy[wy0:wy1], a, b), out=dist2[win])
-        d = (np.sqrt(dist2) - hw) / max(hw, 1e-12)  # in half-widths
-        better = d < best
-        best[better] = d[better]
+            np.minimum(sd[win], _segment_sd(gx[:, wx0:wx1], gy[wy0:wy1], a, b, r[k], r[k + 1]), out=sd[win])
+        # a capsule farther than the margin (in its half-widths) cannot take the pixel
+        better = (sd < best) & (sd <= margin * hw)
+        best[better] = sd[better]
         lab[better] = int(s.part)
-    lab[best > margin] = 0
     inside = m[y0:y1 + 1, x0:x1 + 1]
     if fill:
         lab[~inside & (best > 0.0)] = 0  # outside the mask: only the capsules' interior
@@ -183,8 +201,11 @@ def capsules(params, part_ids: Sequence[int], joints: Sequence = (), *, n_axis: 
         bent = piecewise_bend(axis, g.b0, g.b1, g.b2)
         R = params.rotation_matrix()
         world = params.pose.translation.unsqueeze(1) + (bent.unsqueeze(-2) * R.unsqueeze(1)).sum(-1)
+        # the half-width along the axis, tapered like the model's cross-section
+        widths = hw_t.unsqueeze(-1) * (1.0 + g.taper.unsqueeze(-1) * y / params.half_length().unsqueeze(-1))
     world = world.detach().cpu().numpy()
     hw = hw_t.detach().cpu().numpy()
+    widths = widths.clamp_min(0.0).detach().cpu().numpy()
     out = []
     for k, pid in enumerate(part_ids):
         ends = {-1: world[k, 0], 1: world[k, -1]}
@@ -194,5 +215,5 @@ def capsules(params, part_ids: Sequence[int], joints: Sequence = (), *, n_axis: 
                 ends[j.side_a] = x
             elif pid == j.b:
                 ends[j.side_b] = x
-        out.append(AxisSegment(int(pid), ends[-1], ends[1], float(hw[k]), world[k, 1:-1]))
+        out.append(AxisSegment(int(pid), ends[-1], ends[1], float(hw[k]), world[k, 1:-1], widths[k]))
     return out

@@ -75,9 +75,12 @@ class TrackerOptions:
     overlap: how far (in half-widths) each new part extends past the kink.
     shape_frames / section_frames / section_guard: a part born of a split adapts its whole
     shape (half-width, half-length, squareness, tapering) during its first shape_frames
-    frames (default 0) and its cross-section (half-width and squareness) during its first
-    section_frames frames (default 5); then its shape is held, and only its pose and
-    bending follow the data. The length and tapering set at the split are kept. The
+    frames (default 0) and its cross-section (half-width, squareness and tapering, the
+    width's change along the axis) during its first section_frames frames (default 5);
+    then its shape is held, and only its pose and bending follow the data. The length set
+    at the split is kept. (Until session 12 the tapering was held from the split, at the
+    parent's: links that narrow along their length, like a finger's, were fitted with
+    their mean width, and their labels near the joints lost 1-4 % of the pixels.) The
     cross-section is fitted again because the split sets it from the parent, whose
     squareness fits the whole object, not each link (an ellipse, capped at
     ``max_squareness``, over a thin, a wide and a thin capsule link left the links'
@@ -489,12 +492,13 @@ class ArticulatedTracker:
                            robust_scale=o.robust_scale)
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
         # a new part's shape may adapt during its first frames, then is held (rigid parts): its
-        # cross-section (half-width, squareness) for section_frames, the rest for shape_frames
+        # cross-section (half-width, squareness, tapering) for section_frames, the rest
+        # (its length) for shape_frames
         parts = [self.part(pid) for pid in ids]
         whole = torch.tensor([p.parent is not None and p.age >= o.shape_frames for p in parts], device=points.device)
         section = torch.tensor([p.parent is not None and not self._section_adapts(p) for p in parts],
                                device=points.device)
-        fixed = ({"a1": section, "a2": whole, "eps": section, "taper": whole}
+        fixed = ({"a1": section, "a2": whole, "eps": section, "taper": section}
                  if bool(whole.any() or section.any()) else None)
         for r in range(o.rounds if K > 1 else 1):
             with torch.no_grad():
@@ -536,7 +540,7 @@ class ArticulatedTracker:
         return held
 
     def _section_adapts(self, p: Part) -> bool:
-        """Whether part ``p``'s cross-section (half-width, squareness) follows the data in
+        """Whether part ``p``'s cross-section (half-width, squareness, tapering) follows the data in
         this frame: a part born of a split, in its first ``max(shape_frames,
         section_frames)`` frames, unless the guard has held it."""
         o = self.options
