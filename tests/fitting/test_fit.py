@@ -320,6 +320,26 @@ def test_fit_part_3d_superquadric_points():
     assert float(res.rms) < 0.6
 
 
+def test_fit_part_3d_local_deformations_absorb_a_bump():
+    """3D points of a superquadric with a bump on one side: the local (FEM grid) stage
+    runs (it raised a TypeError before session 12: the grid's interpolation matrix takes
+    u and v) and fits the bump better than the global model alone."""
+    dt = torch.float64
+    g = torch.Generator().manual_seed(22)
+    one = torch.ones(1, dtype=dt)
+    truth = PartParams(Pose(torch.zeros(1, 3, dtype=dt), torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=dt)),
+                       Shape(one, 8 * one, 30 * one, 8 * one, torch.tensor([[1.0, 1.0]], dtype=dt)),
+                       GlobalDeformation(0 * one, 0 * one, -10 * one, 10 * one), None)
+    pts = PartModel.from_params(truth).sample((12, 24), with_normals=False).points.detach()
+    bump = 3.0 * torch.exp(-((pts[..., 1] - 5.0) ** 2) / 50.0) * (pts[..., 0] > 0)
+    pts = pts + torch.stack([bump, torch.zeros_like(bump), torch.zeros_like(bump)], -1)
+    pts = pts + 0.1 * torch.randn(pts.shape, generator=g, dtype=dt)
+    plain = fit_part(pts, max_iter=15)
+    local = fit_part(pts, max_iter=15, local=True, n_nodes=(6, 8))
+    assert local.params.local is not None and float(local.params.local.abs().max()) > 0.1
+    assert float(local.rms) < 0.9 * float(plain.rms)
+
+
 def test_samples_u_given_equals_default_and_is_checked():
     """fit_model with the samples' coordinates passed in (as the tracker does, having them
     already) gives the fit it computes by default; wrong shapes and dtypes are refused."""

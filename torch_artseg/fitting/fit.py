@@ -313,8 +313,12 @@ class _IndexCache:
 
 
 def _local_diag(model: PartModel, u_corr: Tensor, w: Tensor) -> Tensor:
-    """Diagonal of ``sum_i w_i L_i^T L_i`` for the local dofs, shaped like ``model.local``."""
-    L = model.fem.interpolation_matrix(u_corr)  # (B, N, 2n)
+    """Diagonal of ``sum_i w_i L_i^T L_i`` for the local dofs, shaped like ``model.local``
+    (``u_corr``: 2D ``(B, N)`` contour parameters, 3D ``(B, N, 2)`` (u, v))."""
+    if model.dim == 2:
+        L = model.fem.interpolation_matrix(u_corr)  # (B, N, 2n)
+    else:
+        L = model.fem.interpolation_matrix(u_corr[..., 0], u_corr[..., 1])  # (B, N, 4 nu nv)
     diag = (w.unsqueeze(-1) * L.square()).sum(1)
     return diag.reshape(model.local.shape[:-1]).unsqueeze(-1).expand_as(model.local).clone()
 
@@ -524,8 +528,10 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                     if include_local:
                         d = _local_diag(model, u_corr, w)
                         K = model.fem.stiffness(w0=w0, w1=w1, dtype=d.dtype, device=d.device).diagonal()
-                        d = d + def_scale.reshape(-1, 1, 1, 1) * K.reshape(1, -1, 2, 1)
-                        d = d + _damping_floor("local", n_data, hl).reshape(-1, 1, 1, 1) * 1e-2
+                        # per item and dof, like model.local (B, *dofs, d): 2D (B, n, 2, 2), 3D (B, nu, nv, 4, 3)
+                        ones = (1,) * (model.local.dim() - 1)
+                        d = d + def_scale.reshape(-1, *ones) * K.reshape(1, *model.local.shape[1:-1], 1)
+                        d = d + _damping_floor("local", n_data, hl).reshape(-1, *ones) * 1e-2
                         opt.param_groups[1]["damping"] = d
             was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
             opt.step(closure)
