@@ -8,6 +8,7 @@ tracker is still being tuned).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -105,6 +106,20 @@ def test_not_a_video(tmp_path, capsys):
     clip.write_bytes(b"definitely not a video\n" * 50)
     assert main(["fit", str(clip), "--out", str(tmp_path / "out")]) == 2
     assert "video" in error_line(capsys)
+
+
+def test_not_a_video_one_line_in_a_fresh_process(tmp_path):
+    """Run as a program, the error is the only line on stderr: FFmpeg's own complaint
+    about the file (inside OpenCV) is silenced unless the user set its log level."""
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"definitely not a video\n" * 50)
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    code = ("import sys; from torch_artseg.cli import main; "
+            f"sys.exit(main(['fit', {str(clip)!r}, '--out', {str(tmp_path / 'out')!r}]))")
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "video" in lines[0], run.stderr
 
 
 def test_mixed_size_frames(seq, tmp_path, capsys):

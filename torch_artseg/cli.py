@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -395,6 +396,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = bool(getattr(args, "debug", False))
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING,
                         format=f"{PROG}: %(levelname)s: %(name)s: %(message)s")
+    if not debug:
+        # FFmpeg (inside OpenCV) prints its own lines for a file that is not a video
+        # ("moov atom not found"); the command reports such input in its one-line error.
+        # Read when OpenCV first opens a video; an explicit setting of the user's stays.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
     command = {"fit": _cmd_fit, "demo": _cmd_demo}[args.command]
     from .io import InputError
 
