@@ -139,12 +139,16 @@ class TrackerOptions:
     (angles). coast_fraction: a part keeping less than this fraction of its usual data
     coasts on its prediction; pin_coasting: such a part stays joined to its neighbours
     that see their data (default True). reacquire_fraction / reacquire_frames: when at
-    least this fraction of the contour (default 0.2) lies farther than a half-width from
+    least this fraction of the contour (default 0.1) lies farther than a half-width from
     every part's outline for this many frames in a row (default 2), the part with the
     least support relative to its usual one is turned about its joint onto those data
     (None: never; a part that slid onto its neighbour behind an occluder is otherwise not
     found again). Also in frames known to be occluded, whose contour should leave out the
-    occluder's edges (the pipeline cuts them out).
+    occluder's edges (the pipeline cuts them out). (Until session 12 the fraction was 0.2:
+    an arm's lower link coming out from behind an occluder left 13-15 % of the contour
+    unexplained for 5 frames before it reached 0.2; with 0.1 it is re-acquired 5 frames
+    earlier, its labels on the occluded frames 0.87 -> 0.92. No clear synthetic sequence
+    re-acquires either way; on the second renderer 3 of 48 do with 0.1.)
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -185,7 +189,7 @@ class TrackerOptions:
     gate_width: float = 0.1
     max_coast: int = 4
     velocity_damping: float = 0.7
-    reacquire_fraction: float | None = 0.2
+    reacquire_fraction: float | None = 0.1
     reacquire_frames: int = 2
 
     def __post_init__(self) -> None:
