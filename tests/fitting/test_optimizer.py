@@ -96,6 +96,22 @@ def test_energy_never_increases_on_accepted_steps():
     assert n_rejected > 0  # the adaptation was exercised
 
 
+def test_energy_property_is_that_of_the_current_parameters():
+    """``energy`` is None before the first step and after ``reset``; after a step it equals
+    the energies of the current (accepted) parameters, what ``step`` returned."""
+    B, n = 2, 4
+    A = _spd(B, n, seed=7)
+    b = torch.randn(B, n, generator=torch.Generator().manual_seed(8), dtype=F64)
+    prob = Quadratic(A, b, torch.randn(B, n, generator=torch.Generator().manual_seed(9), dtype=F64))
+    opt = PhysicsOptimizer([prob.q], dt=1.0)
+    assert opt.energy is None
+    e = opt.step(prob.closure_for(opt))
+    torch.testing.assert_close(opt.energy, e)
+    torch.testing.assert_close(opt.energy, prob.energy().detach())
+    opt.reset()
+    assert opt.energy is None
+
+
 def test_per_item_dt_adaptation_is_independent():
     """A stiff item does not slow down or destabilise a soft one in the same batch."""
     n = 3

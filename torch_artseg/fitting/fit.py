@@ -332,9 +332,14 @@ _LENGTH_POWER = {"translation": 1, "a1": 1, "a2": 1, "a3": 1, "b1": 1, "b2": 1, 
 _FLOOR_REL = 1e-4  # the damping floor per datum, relative to length^(2 - 2 p)
 
 
-def _damping_floor(name: str, n_data: Tensor, half_length: Tensor, rel: float = _FLOOR_REL) -> Tensor:
-    p = _LENGTH_POWER.get(name, 0)
-    return rel * n_data * half_length ** (2 - 2 * p)
+def _floor_power(name: str) -> int:
+    """The damping floor's power of the length for the named parameter, ``2 - 2 p``."""
+    return 2 - 2 * _LENGTH_POWER.get(name, 0)
+
+
+def _damping_floor(power: int | Tensor, n_data: Tensor, half_length: Tensor, rel: float = _FLOOR_REL) -> Tensor:
+    """``rel * n_data * half_length ** power`` (broadcasting; ``power`` from :func:`_floor_power`)."""
+    return rel * n_data * half_length ** power
 
 
 def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,
@@ -446,20 +451,18 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         opt = PhysicsOptimizer(groups, dt=0.5, grow=2.0, dt_max=1.0, rtol=o.rtol, patience=2, project=model.project_)
         include_local = stage == "local"
 
+        sizes = [math.prod(getattr(model, n).shape[1:]) for n in glob]  # per-item coordinates
         # the damping floor's power of the half-length, per flat coordinate of the global group
-        floor_power = torch.tensor([2 - 2 * _LENGTH_POWER.get(n, 0) for n in glob
-                                    for _ in range(math.prod(getattr(model, n).shape[1:]))],
+        floor_power = torch.tensor([_floor_power(n) for n, size in zip(glob, sizes) for _ in range(size)],
                                    dtype=points.dtype, device=points.device)
         # flat indices (per item) of held parameters in the global group
         hold = None
         if fixed:
-            cols, k = [], 0
-            for n in glob:
-                size = math.prod(getattr(model, n).shape[1:])
+            cols = []
+            for n, size in zip(glob, sizes):
                 f = fixed.get(n)
                 f = torch.zeros(B, dtype=torch.bool, device=points.device) if f is None else f
                 cols.append(f.reshape(B, 1).expand(B, size))
-                k += size
             hold = torch.cat(cols, -1)
 
         def closure():
@@ -514,7 +517,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                     wj = sel(ws).repeat_interleave(J.shape[1] // ws.shape[1], dim=1).unsqueeze(-1)
                     D = J.transpose(1, 2) @ (wj * J)
                     hl = model.params.half_length().detach()
-                    floor = _FLOOR_REL * n_data.unsqueeze(-1) * hl.unsqueeze(-1) ** floor_power
+                    floor = _damping_floor(floor_power, n_data.unsqueeze(-1), hl.unsqueeze(-1))
                     D = D + torch.diag_embed(sel(floor))
                     if hold is not None:
                         # decouple held entries: zero their rows/columns, unit diagonal
@@ -531,7 +534,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         # per item and dof, like model.local (B, *dofs, d): 2D (B, n, 2, 2), 3D (B, nu, nv, 4, 3)
                         ones = (1,) * (model.local.dim() - 1)
                         d = d + def_scale.reshape(-1, *ones) * K.reshape(1, *model.local.shape[1:-1], 1)
-                        d = d + _damping_floor("local", n_data, hl).reshape(-1, *ones) * 1e-2
+                        d = d + _damping_floor(_floor_power("local"), n_data, hl).reshape(-1, *ones) * 1e-2
                         opt.param_groups[1]["damping"] = d
             was_active = ~opt.converged if opt.converged is not None else torch.ones_like(converged)
             opt.step(closure)
@@ -543,7 +546,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
             if log:
                 with torch.no_grad():
                     de, ke, _ = energies(include_local, cache.current)
-                    rms = _rms(points, model(u_s), mask, closed, cache.current)
+                    rms = _rms(points, samples_now, mask, closed, cache.current)
                 hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
             if bool(opt.converged.all()):
                 break
@@ -551,10 +554,10 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     for p in model.parameters():
         p.requires_grad_(True)
     with torch.no_grad():
-        if samples_now is not None and opt._energy is not None:
+        if samples_now is not None and opt.energy is not None:
             # the last stage's optimizer holds the energies at the accepted parameters (with
             # their correspondences, cache.current), whose samples are samples_now
-            energy = opt._energy.clone()
+            energy = opt.energy.clone()
             rms = _rms(points, samples_now, mask, closed, cache.current)
         else:  # no step was taken
             de, ke, _ = energies(local and model.local is not None, cache.current)
@@ -568,8 +571,6 @@ def _rms(points: Tensor, samples: Tensor, mask: Tensor, closed: bool, index: Ten
     corr = closest_points(points, samples, closed=closed, index=index)
     m = mask.to(points.dtype)
     return torch.sqrt((corr.sq_dist * m).sum(-1) / m.sum(-1).clamp_min(1.0))
-
-
 
 
 def fit_part(points: Tensor, *, mask: Tensor | None = None, weights: Tensor | None = None,

@@ -65,8 +65,8 @@ class PhysicsOptimizer(torch.optim.Optimizer):
             after which the preconditioned decrement ``g^T D^-1 g`` (the energy
             a unit step would remove) is at most ``rtol |E| + atol``, or a
             rejected step whose energy change is within that tolerance.
-            Converged items are frozen. ``converged``, ``accepted`` and ``dt``
-            are exposed as ``(B,)`` tensors.
+            Converged items are frozen. ``converged``, ``accepted``, ``dt`` and
+            ``energy`` are exposed as ``(B,)`` tensors.
         project: optional callable applied in place to the proposed parameters
             before they are evaluated (constraints such as positive sizes), so
             that accepted energies are those of feasible parameters. Coordinates
@@ -95,6 +95,12 @@ class PhysicsOptimizer(torch.optim.Optimizer):
         self.stalled: Tensor | None = None  # (B,) stopped at dt_min without a decrease
         self._quiet: Tensor | None = None
         self.accepted: Tensor | None = None
+
+    @property
+    def energy(self) -> Tensor | None:
+        """``(B,)`` the energies at the current (accepted) parameters, as of the last
+        evaluation; None before the first step and after :meth:`reset`."""
+        return self._energy
 
     # torch.optim.Optimizer wraps these two in ``torch._disable_dynamo``, whose first
     # call imports torch._dynamo (seconds of start-up, for a feature unused here)

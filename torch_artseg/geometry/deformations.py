@@ -196,6 +196,12 @@ def piecewise_bend(points: Tensor, b0: Tensor, b1: Tensor, b2: Tensor) -> Tensor
     _check_points(points)
     _check_batch_params(points, {"b0": b0, "b1": b1, "b2": b2})
     check_bending_params(b0, b1, b2)
+    return _piecewise_bend(points, b0, b1, b2)
+
+
+def _piecewise_bend(points: Tensor, b0: Tensor, b1: Tensor, b2: Tensor) -> Tensor:
+    """:func:`piecewise_bend` without the input checks: the centre of bending is the middle
+    of the zone."""
     return _bend(points, b0, 0.5 * (b1 + b2), b1, b2)
 
 

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
 from .._ops import rotate, sqnorm
-from ..geometry.deformations import _bend, _taper, bending_zone, check_bending_params, piecewise_bend, taper
+from ..geometry.deformations import _piecewise_bend, _taper, bending_zone, check_bending_params, piecewise_bend, taper
 from ..geometry.primitives import _superellipse, signed_power, superellipse, superquadric
 from ..geometry.rotations import angle_to_matrix, normalize_quaternion, quaternion_to_matrix
 from .fem import ContourFEM, GridFEM
@@ -273,7 +273,7 @@ def _part_points(p: PartParams, u: Tensor, fem: ContourFEM | GridFEM | None, fra
         s = piecewise_bend(s, g.b0, g.b1, g.b2)
     else:
         s = _taper(e, g.taper, p.half_length())
-        s = _bend(s, g.b0, 0.5 * (g.b1 + g.b2), g.b1, g.b2)
+        s = _piecewise_bend(s, g.b0, g.b1, g.b2)
     d = _local(p, u, fem)
     if d is not None:
         s = s + d

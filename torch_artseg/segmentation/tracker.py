@@ -78,9 +78,9 @@ class TrackerOptions:
     frames (default 0) and its cross-section (half-width, squareness and tapering, the
     width's change along the axis) during its first section_frames frames (default 5);
     then its shape is held, and only its pose and bending follow the data. The length set
-    at the split is kept. (Until session 12 the tapering was held from the split, at the
-    parent's: links that narrow along their length, like a finger's, were fitted with
-    their mean width, and their labels near the joints lost 1-4 % of the pixels.) The
+    at the split is kept. (Until session 12 the tapering was held at the split's, 0:
+    links that narrow along their length, like a finger's, were fitted with their mean
+    width, and their labels near the joints lost 1-4 % of the pixels.) The
     cross-section is fitted again because the split sets it from the parent, whose
     squareness fits the whole object, not each link (an ellipse, capped at
     ``max_squareness``, over a thin, a wide and a thin capsule link left the links'
@@ -1115,9 +1115,13 @@ class ArticulatedTracker:
 
     def _joint_point(self, j: Joint, pid: int) -> Tensor:
         """World position of joint ``j`` as carried by part ``pid``."""
-        side = j.side_of(pid)
-        R, c = _frame_of(self.part(pid).params, side)
-        return c[0] + R[0] @ j.point_in(pid)
+        return self._carried_point(j, pid)[0]
+
+    def _carried_point(self, j: Joint, pid: int) -> tuple[Tensor, Tensor]:
+        """Joint ``j`` as carried by part ``pid``: its world position ``(2,)`` and the
+        rotation ``(2, 2)`` of the end-zone frame that carries it."""
+        R, c = _frame_of(self.part(pid).params, j.side_of(pid))
+        return c[0] + R[0] @ j.point_in(pid), R[0]
 
     def joint_position(self, j: Joint) -> Tensor:
         """World position ``(d,)``: the joint's point on each part, combined by the inverse of
@@ -1127,9 +1131,9 @@ class ArticulatedTracker:
         joint each, of equal widths, give the midpoint."""
         xs, ws = [], []
         for pid in (j.a, j.b):
-            R, c = _frame_of(self.part(pid).params, j.side_of(pid))
-            xs.append(c[0] + R[0] @ j.point_in(pid))
-            ws.append(torch.linalg.inv(self._carried_noise(pid, R[0])))
+            x, R = self._carried_point(j, pid)
+            xs.append(x)
+            ws.append(torch.linalg.inv(self._carried_noise(pid, R)))
         return torch.linalg.solve(ws[0] + ws[1], ws[0] @ xs[0] + ws[1] @ xs[1])
 
     def _carried_noise(self, pid: int, R: Tensor) -> Tensor:
