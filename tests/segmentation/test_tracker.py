@@ -573,3 +573,56 @@ def test_joint_position_trusts_a_middle_link_little_along_its_axis():
     y = (40.0 / ax ** 2 + 44.0 / lat ** 2) / (1 / ax ** 2 + 1 / lat ** 2)
     torch.testing.assert_close(x, torch.tensor([0.5, y], dtype=d))
     assert y > 43.9
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_an_occluded_part_is_held_at_its_split_before_its_joint_is_established(hold, arm_contours):
+    # behind an occluder that hides the far 65 % of the lower link right after the split,
+    # before the joint has turned enough to be established: the split's kink holds the
+    # lower part at the joint; without it the part slides along its axis onto its neighbour
+    seq, pts = arm_contours
+    tr = ArticulatedTracker(options=TrackerOptions(hold_unestablished=hold, swing_coasting=hold))
+    split, worst = None, 0.0
+    for t in range(40):
+        p = pts[t].numpy()
+        hidden = split is not None and t <= split + 14
+        if hidden:
+            V = seq.link_axes[t]
+            tip = np.linalg.norm(p - V[2], axis=1)
+            p = p[(tip > 0.65 * np.linalg.norm(V[2] - V[1])) | (np.linalg.norm(p - V[0], axis=1) < tip)]
+        st = tr.step(torch.from_numpy(p), occluded=hidden)
+        if split is None and st.split is not None:
+            split = t
+            assert not tr.joints[0].established
+        elif hidden:
+            V = seq.link_axes[t]
+            c = st.params.pose.translation.numpy()
+            worst = max(worst, float(np.linalg.norm(c - 0.5 * (V[1] + V[2]), axis=1).min()))
+    assert split is not None
+    assert (worst < 6.0) == hold, worst
+
+
+@pytest.mark.parametrize("swing", [True, False])
+def test_a_coasting_part_turns_with_what_it_sees_of_itself(swing, arm_contours):
+    # the far 60 % of the lower link hidden (it coasts: coast_fraction 0.6) while the arm
+    # turns back (frames played backwards, two at a time): the prediction goes on forwards,
+    # the joined part follows what is left of its link
+    seq, pts = arm_contours
+    tr = ArticulatedTracker(options=TrackerOptions(swing_coasting=swing, coast_fraction=0.6))
+    for t in range(44):
+        tr.step(pts[t])
+    assert len(tr.parts) == 2 and tr.joints[0].established
+    errors = []
+    for t in range(43, 28, -2):
+        p = pts[t].numpy()
+        V = seq.link_axes[t]
+        tip = np.linalg.norm(p - V[2], axis=1)
+        p = p[(tip > 0.6 * np.linalg.norm(V[2] - V[1])) | (np.linalg.norm(p - V[0], axis=1) < tip)]
+        st = tr.step(torch.from_numpy(p), occluded=True)
+        c = st.params.pose.translation.numpy()
+        i = int(np.argmin(np.linalg.norm(c - 0.5 * (V[1] + V[2]), axis=1)))
+        assert tr.parts[i].coasting
+        d = V[2] - V[1]
+        err = (float(st.params.pose.rotation[i]) - np.arctan2(-d[0], d[1]) + np.pi / 2) % np.pi - np.pi / 2
+        errors.append(abs(np.degrees(err)))
+    assert (max(errors) < 3.0) == swing and (max(errors) > 8.0) != swing, errors

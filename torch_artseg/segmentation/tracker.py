@@ -138,7 +138,16 @@ class TrackerOptions:
     (acceleration), in half-widths (translations) and in half-widths per half-length
     (angles). coast_fraction: a part keeping less than this fraction of its usual data
     coasts on its prediction; pin_coasting: such a part stays joined to its neighbours
-    that see their data (default True). reacquire_fraction / reacquire_frames: when at
+    that see their data (default True); swing_coasting: a coasting part joined to a part
+    that sees its data keeps its shape but fits its pose to what it sees of itself, the
+    joint holding its position (default True; False: it keeps its predicted pose. Under
+    the occlusion experiment an arm's lower link, 29-50 % visible, stopped turning while
+    its coasting part went on at the predicted rate). hold_unestablished: in a frame
+    known to be occluded, a joint not yet established holds its two parts at the split's
+    kink like an established one (default True; False: no constraint before the joint is
+    established, and a part whose far end is hidden slides along its axis onto its
+    neighbour). Both act only in frames known to be occluded or on coasting parts.
+    reacquire_fraction / reacquire_frames: when at
     least this fraction of the contour (default 0.1) lies farther than a half-width from
     every part's outline for this many frames in a row (default 2), the part with the
     least support relative to its usual one is turned about its joint onto those data
@@ -175,6 +184,8 @@ class TrackerOptions:
     joint_settle_frames: int = 5
     joint_settle_scale: float = 3.0
     pin_coasting: bool = True
+    hold_unestablished: bool = True
+    swing_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
     section_frames: int = 5
@@ -445,7 +456,10 @@ class ArticulatedTracker:
         ``occluded``: the frame is known to be occluded (every part bends with
         ``bending_stiffness``)."""
         o = self.options
-        est = [j for j in self.joints if j.established]
+        # in a frame known to be occluded, a joint not yet established holds its parts at
+        # the split's kink: its parts' poses are then no evidence for the joint, and a part
+        # whose far end is hidden otherwise slides along its axis onto its neighbour
+        est = [j for j in self.joints if j.established or (occluded and o.hold_unestablished)]
         k = o.joint_stiffness * n_data
         child = o.bending_stiffness if occluded else o.child_bending_stiffness
         kb = n_data * torch.tensor([o.bending_stiffness if self.part(pid).parent is None else child
@@ -513,7 +527,11 @@ class ArticulatedTracker:
                 if r == 0:
                     coast = self._coasting(ids, weights)
                     if bool(coast.any()):
-                        held = {n: coast | (fixed[n] if fixed and n in fixed else torch.zeros_like(coast))
+                        # a coasting part joined to a neighbour that sees its data still
+                        # turns with what it sees of itself: the joint holds its position
+                        swing = coast & self._swinging(ids, occluded).to(coast.device)
+                        held = {n: (coast & ~swing if n in ("translation", "rotation") else coast)
+                                | (fixed[n] if fixed and n in fixed else torch.zeros_like(coast))
                                 for n in ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")}
                         fixed = held
             extra = self._prior_energy(ids, weights.sum(-1), occluded=occluded)
@@ -566,6 +584,18 @@ class ArticulatedTracker:
                 shift = torch.stack(gaps).mean(0)
                 p = part.params
                 part.params = p._replace(pose=p.pose._replace(translation=p.pose.translation + shift))
+
+    def _swinging(self, ids: list[int], occluded: bool) -> Tensor:
+        """``(K,)`` bool: parts held by a joint (in the fit's energy) to a part that is
+        not coasting."""
+        o = self.options
+        out = torch.zeros(len(ids), dtype=torch.bool)
+        if not o.swing_coasting:
+            return out
+        for i, pid in enumerate(ids):
+            out[i] = any(j.established or (occluded and o.hold_unestablished)
+                         for j, _ in self._seen_joints(pid))
+        return out
 
     def _seen_joints(self, pid: int) -> list:
         """``(joint, other part id)`` for the joints of part ``pid`` whose other part is not
