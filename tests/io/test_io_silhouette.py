@@ -106,6 +106,10 @@ def test_errors(scene, shapes):
         segment_foreground(np.zeros((60, 80, 4), np.uint8))
     with pytest.raises(ValueError, match="shadow_ratio"):
         Segmenter(shadow_ratio=1.5)
+    with pytest.raises(ValueError, match="deep_shadow_ratio"):
+        Segmenter(deep_shadow_ratio=0.8)  # above shadow_ratio (0.6)
+    with pytest.raises(ValueError, match="max_shadow_fraction"):
+        Segmenter(max_shadow_fraction=1.0)
 
 
 def test_faint_shaded_side_joins_the_object():
@@ -243,3 +247,34 @@ def test_local_background_follows_blotches(shapes, seed):
     assert iou(on.mask, truth) >= 0.95
     assert (on.mask & ~truth).sum() < 0.03 * truth.sum()
     assert iou(on.mask, truth) >= iou(off.mask, truth) - 0.005
+
+
+@pytest.mark.parametrize("case", ["dark_on_bright", "coloured_same_brightness", "blue_on_green"])
+def test_a_deep_cast_shadow_stays_background(case, scene, shapes):
+    # a shadow that takes up to half the background's light (brightness ratio down to about
+    # 0.55, below shadow_ratio) and keeps its colour: only the deep test leaves it out
+    img, truth, _ = scene(_articulated(shapes), noise=4 / 255, shadow=0.5, seed=1, **CASES[case])
+    deep = segment_foreground(img)
+    shallow = segment_foreground(img, deep_shadow_ratio=None)
+    assert (shallow & ~truth).sum() > 0.1 * truth.sum()
+    assert (deep & ~truth).sum() < 0.04 * truth.sum()
+    assert (truth & ~deep).sum() < 0.02 * truth.sum()
+
+
+def test_a_dark_object_of_the_background_colour_is_not_taken_for_shadow(scene, shapes):
+    # grey on grey at half the brightness: every pixel of it passes the deep ratio test, but
+    # the object's own shading and the background's darkening coincide: nothing is taken out
+    img, truth, _ = scene(_articulated(shapes), noise=4 / 255, shadow=0.0, seed=1,
+                          obj=(0.3, 0.3, 0.3), bg0=(0.6, 0.6, 0.6), bg1=(0.6, 0.6, 0.6), vignette=0.0)
+    mask = segment_foreground(img)
+    assert iou(mask, truth) >= 0.95
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_deep_shadow_test_leaves_an_unshadowed_object_as_it_was(case, scene, shapes):
+    # no shadow: a dark object's edge pixels (a mix of it and the background) look like the
+    # background darkened, but stay: between the object and the background, more than half object
+    img, truth, _ = scene(_articulated(shapes), noise=4 / 255, shadow=0.0, seed=1, **CASES[case])
+    deep = segment_foreground(img)
+    shallow = segment_foreground(img, deep_shadow_ratio=None)
+    assert (deep ^ shallow).sum() <= 0.005 * truth.sum()

@@ -14,7 +14,9 @@ Algorithm (:class:`Segmenter`):
    the spread of neighbouring-pixel differences and by one grey level.
 3. Distance ``z`` = colour distance to the background normalised by the noise scale.
    Pixels explained as shadow (darker than the background by a ratio in
-   ``[shadow_ratio, 1]`` with the background's chromaticity) are never object.
+   ``[shadow_ratio, 1]`` with the background's chromaticity) are never object; nor those
+   of a deeper cast shadow (down to ``deep_shadow_ratio``) whose colour is nearer the
+   background's darkening than the object's shading.
 4. Threshold: Otsu on ``z``, then the midpoint between background and the object's
    typical contrast (iterated ``t = median(z | z > t) / 2``), never below a noise bound.
    Low-contrast blurred shadows thus stay background.
@@ -166,6 +168,16 @@ class Segmenter:
             ``weak_threshold`` (default 4) noise units of that average, and is not shadow;
             at most 3 rings are added. Off where the object's colour and the background's
             have the same chromaticity (a shading line through the background).
+        deep_shadow_ratio: a darker cast shadow, down to this brightness ratio (default 0.4,
+            i.e. up to 60 % darkening; None: off), is taken out of the object where it keeps
+            the background's chromaticity and is nearer the background's darkening than the
+            object's own shading (its local colour scaled) by 3 noise units, unless that
+            would take out more than ``max_shadow_fraction`` (default 1/3) of the object's
+            coarse region (rather a dark object of the background's colour). A pixel of a dark
+            object's blurred edge, a mix of object and background, also looks like the
+            background darkened: one between the rest of the object and the background that
+            is more than half object as such a mix stays (a shadow next to the object has
+            more shadow beyond it).
         local_background: correct the polynomial background locally (default True): its
             residual on this frame's background pixels is smoothed (normalised Gaussian
             convolution, sigma the object's largest half-width, at least 4 px) and added,
@@ -190,6 +202,8 @@ class Segmenter:
         edge_contrast: str = "interior",
         shaded_rim: bool = True,
         local_background: bool = True,
+        deep_shadow_ratio: float | None = 0.4,
+        max_shadow_fraction: float = 1.0 / 3.0,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
@@ -217,6 +231,13 @@ class Segmenter:
         self.degree = degree
         self.border = float(border)
         self.shadow_ratio = shadow_ratio
+        if deep_shadow_ratio is not None and not (0.0 < deep_shadow_ratio <= (shadow_ratio or 1.0)):
+            raise ValueError(f"deep_shadow_ratio: expected None or a ratio in (0, shadow_ratio], "
+                             f"got {deep_shadow_ratio}")
+        if not 0.0 < max_shadow_fraction < 1.0:
+            raise ValueError(f"max_shadow_fraction: expected a fraction in (0, 1), got {max_shadow_fraction}")
+        self.deep_shadow_ratio = deep_shadow_ratio
+        self.max_shadow_fraction = float(max_shadow_fraction)
         self.min_noise_threshold = float(min_noise_threshold)
         self.keep_ratio = float(keep_ratio)
         self.min_area = float(min_area)
@@ -325,6 +346,62 @@ class Segmenter:
         bb = cv2.transform(cv2.multiply(bg, bg), wts) + np.float32(1e-12)
         ff = cv2.transform(cv2.multiply(img, img), wts)
         return z, _shadow_test(fb, bb, ff, self.shadow_ratio)
+
+    def _deepen_shadow(self, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, z: np.ndarray,
+                       shadow: np.ndarray, coarse: np.ndarray, t_mid: float, t_low: float, what: str):
+        """Take a deep cast shadow (darkened down to ``deep_shadow_ratio``) out of the
+        coarse region (see ``deep_shadow_ratio``). Returns ``(shadow, coarse, t_mid, t_low,
+        deep)``, ``deep`` the pixels taken out (None if none)."""
+        keep = shadow, coarse, t_mid, t_low, None
+        if self.deep_shadow_ratio is None or self.shadow_ratio is None:
+            return keep
+        x0, y0, x1, y1 = _box_around(coarse, 4)
+        box = (slice(y0, y1), slice(x0, x1))
+        cb = coarse[box]
+        wts = (1.0 / noise.astype(np.float32)).reshape(1, 1, 3)
+        f = img[box] * wts
+        b = bg[box] * wts
+        fb = (f * b).sum(-1)
+        bb = (b * b).sum(-1) + np.float32(1e-12)
+        ff = (f * f).sum(-1)
+        cand = _shadow_test(fb, bb, ff, self.deep_shadow_ratio) & ~shadow[box] & (cb > 0)
+        if not cand.any():
+            return keep
+        # the object's local colour: an average (sigma 3 px) over the core of the coarse
+        # region less the candidates (in a shadow's core the region is not the object)
+        core = cv2.erode(((cb > 0) & ~cand).astype(np.uint8), self._kernel5).astype(np.float32)
+        den = cv2.GaussianBlur(core, (0, 0), 3.0)
+        num = cv2.GaussianBlur(f * core[..., None], (0, 0), 3.0)
+        ys, xs = np.nonzero(cand)
+        c = num[ys, xs] / np.maximum(den[ys, xs], 1e-6)[:, None]
+        fv, bv = f[ys, xs], b[ys, xs]
+        alpha = np.clip(fb[ys, xs] / bb[ys, xs], self.deep_shadow_ratio, 1.0)
+        d_shadow = np.linalg.norm(fv - alpha[:, None] * bv, axis=-1)
+        sc = np.clip((fv * c).sum(-1) / np.maximum((c * c).sum(-1), 1e-12), 0.0, 1.5)
+        d_object = np.linalg.norm(fv - sc[:, None] * c, axis=-1)
+        # shadow: nearer the background's darkening than the object's own shading (a shaded
+        # side keeps the object's colour) by 3 noise units
+        ok = (d_shadow + 3.0 < d_object) & (den[ys, xs] > 1e-3)
+        # but a pixel of a dark object's blurred edge, a mix of object and background, also
+        # looks like the background darkened: one between the rest of the object and the
+        # background (a shadow next to the object has more shadow beyond it) that is more
+        # than half object as such a mix stays
+        cmb = c - bv
+        mix = ((fv - bv) * cmb).sum(-1) / np.maximum((cmb * cmb).sum(-1), 1e-12)
+        rest = ((cb > 0) & ~cand).astype(np.uint8)
+        edge = ((cv2.dilate(rest, self._kernel3)[ys, xs] > 0)
+                & (cv2.dilate((cb == 0).astype(np.uint8), self._kernel3)[ys, xs] > 0))
+        ok &= ~(edge & (mix > 0.5))
+        n_ok = int(ok.sum())
+        if n_ok == 0 or n_ok > self.max_shadow_fraction * int(cv2.countNonZero(coarse)):
+            return keep
+        deep = np.zeros_like(shadow)
+        deep[y0 + ys[ok], x0 + xs[ok]] = True
+        try:
+            coarse2, t_mid2, t_low2 = self._coarse(z, shadow | deep, what)
+        except InputError:
+            return keep
+        return shadow | deep, coarse2, t_mid2, t_low2, deep
 
     def _threshold(self, z: np.ndarray) -> float:
         """``contrast_fraction`` of the way from background to the typical object contrast
@@ -450,10 +527,14 @@ class Segmenter:
         noise = self._noise
         z, shadow = self._distance(img, bg, noise)
         coarse, t_mid, t_low = self._coarse(z, shadow, what)
+        shadow, coarse, t_mid, t_low, deep = self._deepen_shadow(img, bg, noise, z, shadow, coarse, t_mid, t_low,
+                                                                 what)
         if self.local_background:
             bg, noise = self._local_background(img, bg, z, shadow, coarse)
             z, shadow = self._distance(img, bg, noise)
             coarse, t_mid, t_low = self._coarse(z, shadow, what)
+            shadow, coarse, t_mid, t_low, deep = self._deepen_shadow(img, bg, noise, z, shadow, coarse, t_mid,
+                                                                     t_low, what)
         core = cv2.erode(coarse, self._kernel5)
         if not core.any():
             core = coarse
@@ -488,6 +569,8 @@ class Segmenter:
             mask = self._grow_faint(mask, z, score, img, bg)
         if self.shaded_rim:
             mask = self._grow_shaded(mask, score, img, bg, noise)
+        if deep is not None:
+            mask[deep] = 0  # the rim growths test shadow only down to shadow_ratio
         mask, big = _keep_components(mask, self.keep_ratio)
         if self.fill_holes:
             mask = _fill_holes(mask)
