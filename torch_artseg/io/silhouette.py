@@ -347,12 +347,12 @@ class Segmenter:
         ff = cv2.transform(cv2.multiply(img, img), wts)
         return z, _shadow_test(fb, bb, ff, self.shadow_ratio)
 
-    def _deepen_shadow(self, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, z: np.ndarray,
-                       shadow: np.ndarray, coarse: np.ndarray, t_mid: float, t_low: float, what: str):
+    def _deepen_shadow(self, img: np.ndarray, bg: np.ndarray, noise: np.ndarray,
+                       shadow: np.ndarray, coarse: np.ndarray):
         """Take a deep cast shadow (darkened down to ``deep_shadow_ratio``) out of the
-        coarse region (see ``deep_shadow_ratio``). Returns ``(shadow, coarse, t_mid, t_low,
-        deep)``, ``deep`` the pixels taken out (None if none)."""
-        keep = shadow, coarse, t_mid, t_low, None
+        coarse region (see ``deep_shadow_ratio``). Returns ``(shadow, coarse, deep)``,
+        ``deep`` the pixels taken out (None if none)."""
+        keep = shadow, coarse, None
         if self.deep_shadow_ratio is None or self.shadow_ratio is None:
             return keep
         x0, y0, x1, y1 = _box_around(coarse, 4)
@@ -369,7 +369,8 @@ class Segmenter:
             return keep
         # the object's local colour: an average (sigma 3 px) over the core of the coarse
         # region less the candidates (in a shadow's core the region is not the object)
-        core = cv2.erode(((cb > 0) & ~cand).astype(np.uint8), self._kernel5).astype(np.float32)
+        rest = ((cb > 0) & ~cand).astype(np.uint8)
+        core = cv2.erode(rest, self._kernel5).astype(np.float32)
         den = cv2.GaussianBlur(core, (0, 0), 3.0)
         num = cv2.GaussianBlur(f * core[..., None], (0, 0), 3.0)
         ys, xs = np.nonzero(cand)
@@ -388,7 +389,6 @@ class Segmenter:
         # than half object as such a mix stays
         cmb = c - bv
         mix = ((fv - bv) * cmb).sum(-1) / np.maximum((cmb * cmb).sum(-1), 1e-12)
-        rest = ((cb > 0) & ~cand).astype(np.uint8)
         edge = ((cv2.dilate(rest, self._kernel3)[ys, xs] > 0)
                 & (cv2.dilate((cb == 0).astype(np.uint8), self._kernel3)[ys, xs] > 0))
         ok &= ~(edge & (mix > 0.5))
@@ -397,11 +397,11 @@ class Segmenter:
             return keep
         deep = np.zeros_like(shadow)
         deep[y0 + ys[ok], x0 + xs[ok]] = True
-        try:
-            coarse2, t_mid2, t_low2 = self._coarse(z, shadow | deep, what)
-        except InputError:
+        coarse = coarse.copy()
+        coarse[deep] = 0
+        if not coarse.any():
             return keep
-        return shadow | deep, coarse2, t_mid2, t_low2, deep
+        return shadow | deep, coarse, deep
 
     def _threshold(self, z: np.ndarray) -> float:
         """``contrast_fraction`` of the way from background to the typical object contrast
@@ -527,14 +527,13 @@ class Segmenter:
         noise = self._noise
         z, shadow = self._distance(img, bg, noise)
         coarse, t_mid, t_low = self._coarse(z, shadow, what)
-        shadow, coarse, t_mid, t_low, deep = self._deepen_shadow(img, bg, noise, z, shadow, coarse, t_mid, t_low,
-                                                                 what)
         if self.local_background:
+            # (the correction leaves out what differs clearly from the background, a deep
+            # cast shadow too: that is taken out of the object once, after it)
             bg, noise = self._local_background(img, bg, z, shadow, coarse)
             z, shadow = self._distance(img, bg, noise)
             coarse, t_mid, t_low = self._coarse(z, shadow, what)
-            shadow, coarse, t_mid, t_low, deep = self._deepen_shadow(img, bg, noise, z, shadow, coarse, t_mid,
-                                                                     t_low, what)
+        shadow, coarse, deep = self._deepen_shadow(img, bg, noise, shadow, coarse)
         core = cv2.erode(coarse, self._kernel5)
         if not core.any():
             core = coarse
