@@ -174,6 +174,25 @@ def test_occluder_cutting_the_object_in_two_keeps_both_pieces_visible():
     assert not (st.visible & occ).any()
 
 
+def test_a_dark_object_keeps_its_pixels_next_to_the_occluder():
+    # a dark object: the shade line of the occluder's colour, run down to black, passes
+    # near it; from min_shade (0.2) of the occluder's colour on, fewer of its visible pixels
+    # next to the occluder are taken for the occluder's shaded side
+    lost = {}
+    for ms in (0.0, 0.2):
+        rng = np.random.default_rng(6)
+        det = OcclusionDetector(colours=ColourModel(min_shade=ms))
+        kw = dict(albedo=(0.12, 0.08, 0.08), bg=(0.6, 0.55, 0.75))
+        for g in (0.99, 1.0, 1.01):
+            frame, obj, _, _ = _scene(rng, gain=g, **kw)
+            det.learn(frame, obj)
+        frame, obj, occ, back = _scene(rng, occluder=(100, 70, 20, 13), **kw)
+        st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+        assert st.occluded and not (st.visible & occ).any()
+        lost[ms] = int((obj & ~occ & ~st.visible).sum())
+    assert lost[0.2] < 0.9 * lost[0.0], lost
+
+
 def test_foreign_before_learning_and_shapes():
     cm = ColourModel()
     frame = np.zeros((10, 12, 3), np.uint8)
@@ -189,7 +208,7 @@ def test_foreign_before_learning_and_shapes():
 
 
 @pytest.mark.parametrize("kw", [dict(threshold=0.0), dict(band=-1.0), dict(min_blob=1.0), dict(reach=-1.0),
-                                dict(min_pixels=2)])
+                                dict(min_pixels=2), dict(min_shade=1.0), dict(min_shade=-0.1)])
 def test_colour_model_rejects_bad_options(kw):
     with pytest.raises(ValueError):
         ColourModel(**kw)

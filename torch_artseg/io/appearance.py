@@ -103,10 +103,17 @@ class ColourModel:
             occluder's shaded side, whose colour may come close to the object's), in
             units of the blob's equivalent radius ``sqrt(area / pi)`` (default 1.0; at
             least ``band`` px).
+        min_shade: the darkest shade of a blob's colour that its growth takes for the
+            occluder's shaded side, as a fraction of its median colour (default 0.2). With 0
+            (until session 13) the shade line ran through black, and a dark object's pixels
+            next to the occluder were nearer it than the object's model: the occluded arm
+            lost a 2-3 px band along the occluder (its labels on the occluded frames 0.93
+            -> 0.96 with 0.2).
     """
 
     def __init__(self, *, rate: float = 0.3, threshold: float = 50.0, min_pixels: int = 50,
-                 band: float = 4.0, min_blob: float = 0.002, reach: float = 1.0) -> None:
+                 band: float = 4.0, min_blob: float = 0.002, reach: float = 1.0,
+                 min_shade: float = 0.2) -> None:
         if not 0 < rate <= 1:
             raise ValueError(f"rate: expected in (0, 1], got {rate}")
         if not (np.isfinite(threshold) and threshold > 0):
@@ -121,6 +128,9 @@ class ColourModel:
         if not (np.isfinite(reach) and reach >= 0):
             raise ValueError(f"reach: expected a multiple of the blob's radius >= 0, got {reach}")
         self.band, self.min_blob, self.reach = float(band), float(min_blob), float(reach)
+        if not 0 <= min_shade < 1:
+            raise ValueError(f"min_shade: expected a fraction of the blob's colour in [0, 1), got {min_shade}")
+        self.min_shade = float(min_shade)
         self.mean: np.ndarray | None = None  # (3,)
         self.cov: np.ndarray | None = None  # (3, 3)
         self._icov: np.ndarray | None = None
@@ -307,7 +317,7 @@ class ColourModel:
         blobs = lut[lab]
         # Grow the blobs over the rest of the occluder: connected pixels that are foreign, or
         # whose colour lies nearer a shade of the blob's own colour (v * its median colour,
-        # v >= 0: its shaded side may come close to the object's colour) than to the
+        # v >= min_shade: its shaded side may come close to the object's colour) than to the
         # object's model; as far as ``reach`` times the largest blob's equivalent radius (at
         # least ``band`` px); then one more pixel (its blend with the object or the background).
         sel = comp_px == obj
@@ -318,7 +328,7 @@ class ColourModel:
         for k in keep:
             mo = np.median(_as_unit(frame[lab == k]), axis=0)
             Wmo = W @ mo
-            v = np.maximum(colours @ Wmo / max(float(mo @ Wmo), 1e-12), 0.0)
+            v = np.maximum(colours @ Wmo / max(float(mo @ Wmo), 1e-12), self.min_shade)
             r = colours - v[:, None] * mo
             nearer |= np.einsum("ni,ij,nj->n", r, W, r) < d2[sel]
         grow_set = cand.copy()
