@@ -358,25 +358,25 @@ class Segmenter:
         x0, y0, x1, y1 = _box_around(coarse, 4)
         box = (slice(y0, y1), slice(x0, x1))
         cb = coarse[box]
-        wts = (1.0 / noise.astype(np.float32)).reshape(1, 1, 3)
-        f = img[box] * wts
-        b = bg[box] * wts
-        fb = (f * b).sum(-1)
-        bb = (b * b).sum(-1) + np.float32(1e-12)
-        ff = (f * f).sum(-1)
-        cand = _shadow_test(fb, bb, ff, self.deep_shadow_ratio) & ~shadow[box] & (cb > 0)
-        if not cand.any():
+        ys, xs = np.nonzero((cb > 0) & ~shadow[box])
+        f_px, b_px = img[box][ys, xs], bg[box][ys, xs]
+        flag = _shadow_flags(f_px, b_px, noise, self.deep_shadow_ratio)
+        if not flag.any():
             return keep
+        ys, xs = ys[flag], xs[flag]
+        cand = np.zeros(cb.shape, bool)
+        cand[ys, xs] = True
+        wts = (1.0 / noise.astype(np.float32)).reshape(1, 3)
+        fv, bv = f_px[flag] * wts, b_px[flag] * wts  # in noise units
+        f = img[box] * wts.reshape(1, 1, 3)
         # the object's local colour: an average (sigma 3 px) over the core of the coarse
         # region less the candidates (in a shadow's core the region is not the object)
         rest = ((cb > 0) & ~cand).astype(np.uint8)
         core = cv2.erode(rest, self._kernel5).astype(np.float32)
         den = cv2.GaussianBlur(core, (0, 0), 3.0)
         num = cv2.GaussianBlur(f * core[..., None], (0, 0), 3.0)
-        ys, xs = np.nonzero(cand)
         c = num[ys, xs] / np.maximum(den[ys, xs], 1e-6)[:, None]
-        fv, bv = f[ys, xs], b[ys, xs]
-        alpha = np.clip(fb[ys, xs] / bb[ys, xs], self.deep_shadow_ratio, 1.0)
+        alpha = np.clip((fv * bv).sum(-1) / ((bv * bv).sum(-1) + np.float32(1e-12)), self.deep_shadow_ratio, 1.0)
         d_shadow = np.linalg.norm(fv - alpha[:, None] * bv, axis=-1)
         sc = np.clip((fv * c).sum(-1) / np.maximum((c * c).sum(-1), 1e-12), 0.0, 1.5)
         d_object = np.linalg.norm(fv - sc[:, None] * c, axis=-1)

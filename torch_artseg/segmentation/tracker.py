@@ -456,10 +456,7 @@ class ArticulatedTracker:
         ``occluded``: the frame is known to be occluded (every part bends with
         ``bending_stiffness``)."""
         o = self.options
-        # in a frame known to be occluded, a joint not yet established holds its parts at
-        # the split's kink: its parts' poses are then no evidence for the joint, and a part
-        # whose far end is hidden otherwise slides along its axis onto its neighbour
-        est = [j for j in self.joints if j.established or (occluded and o.hold_unestablished)]
+        est = [j for j in self.joints if self._joins(j, occluded)]
         k = o.joint_stiffness * n_data
         child = o.bending_stiffness if occluded else o.child_bending_stiffness
         kb = n_data * torch.tensor([o.bending_stiffness if self.part(pid).parent is None else child
@@ -529,7 +526,7 @@ class ArticulatedTracker:
                     if bool(coast.any()):
                         # a coasting part joined to a neighbour that sees its data still
                         # turns with what it sees of itself: the joint holds its position
-                        swing = coast & self._swinging(ids, occluded).to(coast.device)
+                        swing = coast & self._swinging(ids, occluded, coast.device)
                         held = {n: (coast & ~swing if n in ("translation", "rotation") else coast)
                                 | (fixed[n] if fixed and n in fixed else torch.zeros_like(coast))
                                 for n in ("translation", "rotation", "a1", "a2", "eps", "taper", "b0", "b1", "b2")}
@@ -585,17 +582,19 @@ class ArticulatedTracker:
                 p = part.params
                 part.params = p._replace(pose=p.pose._replace(translation=p.pose.translation + shift))
 
-    def _swinging(self, ids: list[int], occluded: bool) -> Tensor:
-        """``(K,)`` bool: parts held by a joint (in the fit's energy) to a part that is
-        not coasting."""
-        o = self.options
-        out = torch.zeros(len(ids), dtype=torch.bool)
-        if not o.swing_coasting:
-            return out
-        for i, pid in enumerate(ids):
-            out[i] = any(j.established or (occluded and o.hold_unestablished)
-                         for j, _ in self._seen_joints(pid))
-        return out
+    def _joins(self, j: Joint, occluded: bool) -> bool:
+        """Whether joint ``j`` holds its parts together in this frame's fit: once
+        established; before that, in a frame known to be occluded (``hold_unestablished``),
+        at the split's kink: its parts' poses are then no evidence for the joint, and a part
+        whose far end is hidden otherwise slides along its axis onto its neighbour."""
+        return j.established or (occluded and self.options.hold_unestablished)
+
+    def _swinging(self, ids: list[int], occluded: bool, device) -> Tensor:
+        """``(K,)`` bool: parts held by a joint (in the fit's energy, :meth:`_joins`) to a
+        part that is not coasting."""
+        flags = [self.options.swing_coasting and any(self._joins(j, occluded) for j, _ in self._seen_joints(pid))
+                 for pid in ids]
+        return torch.tensor(flags, dtype=torch.bool, device=device)
 
     def _seen_joints(self, pid: int) -> list:
         """``(joint, other part id)`` for the joints of part ``pid`` whose other part is not
