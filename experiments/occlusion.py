@@ -6,8 +6,11 @@ motion, same seed), and the metrics are written side by side:
 parts at the end, median joint error over all frames once established
 (occluded ones included), label accuracy on the *visible* object pixels over
 the last quarter and over the occluded frames (for the clear run: the same frames
-and the pixels visible in the occluded run, like for like), and the fraction of
-occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (with
+and the pixels visible in the occluded run, like for like), the same over those
+occluded frames in which the clear run already has all its parts (a part cannot be
+labelled before its split: on a 3-link chain occluded while it first bends, most
+occluded frames come before the splits, with or without the occluder), and the
+fraction of occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (with
 ``--out DIR``: ``DIR/occlusion.csv``).
 
 ``--variants`` adds re-renderings of some sequences (same chain, motion and occluder
@@ -19,6 +22,7 @@ drawn one), a lighter (``light``) and a darker (``dark``) background.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 from pathlib import Path
@@ -36,10 +40,21 @@ from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
 
-def _run(seq, root: Path, *, like=None) -> dict:
-    """Metrics of one run. ``like``: the occluded version of a clear ``seq``: its label
-    accuracy on the occluded frames is then measured on the same frames and the same
-    (visible there) pixels, for a like-for-like comparison."""
+def _part_counts(out: Path, T: int) -> np.ndarray:
+    """``(T,)`` number of live parts per frame, from ``parts.csv``."""
+    counts = np.zeros(T, dtype=int)
+    for r in csv.DictReader(open(out / "parts.csv")):
+        counts[int(r["frame"])] += 1
+    return counts
+
+
+def _run(seq, root: Path, *, like=None, found=None) -> tuple[dict, np.ndarray]:
+    """Metrics of one run and the frames in which it has all its true parts.
+
+    ``like``: the occluded version of a clear ``seq``: its label accuracy on the
+    occluded frames is then measured on the same frames and the same (visible there)
+    pixels, for a like-for-like comparison. ``found``: ``(T,)`` bool, the frames in which
+    the clear run has all its parts (default: this run's own)."""
     write_synthetic_frames(seq, root / "frames")
     res = run_sequence(open_frames(root / "frames"), root / "result")
     out = root / "result"
@@ -48,15 +63,32 @@ def _run(seq, root: Path, *, like=None) -> dict:
     labels = _read_png_labels(out / "labels", T)
     q = slice(T - T // 4, T)
     ref = seq if like is None else like
-    occ_frames = np.nonzero(ref.occluder.reshape(T, -1).any(-1))[0]
-    truth = np.where(ref.labels[occ_frames] > 0, seq.labels[occ_frames], 0)
-    acc_occ = label_accuracy(truth, labels[occ_frames]) if len(occ_frames) else float("nan")
+    has_all = _part_counts(out, T) == seq.joints.shape[1] + 1
+    found = has_all if found is None else found
+    occluded = ref.occluder.reshape(T, -1).any(-1)
+
+    def acc(frames):
+        truth = np.where(ref.labels[frames] > 0, seq.labels[frames], 0)
+        return round(label_accuracy(truth, labels[frames]), 4) if len(frames) else float("nan")
+
     occ_px = seq.occluder & (seq.labels_full == 0) | (seq.occluder & (seq.labels == 0))
     leak = float((labels[occ_px] != 0).mean()) if occ_px.any() else float("nan")
     return dict(parts=len(summary["parts"]), joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
                 label_acc_last_quarter=round(label_accuracy(seq.labels[q], labels[q]), 4),
-                label_acc_occluded_frames=round(acc_occ, 4), occluder_labelled=round(leak, 4),
-                fps=round(res.frames_per_second, 2))
+                label_acc_occluded_frames=acc(np.nonzero(occluded)[0]),
+                occluded_frames_found=int((occluded & found).sum()),
+                label_acc_occluded_found=acc(np.nonzero(occluded & found)[0]),
+                occluder_labelled=round(leak, 4), fps=round(res.frames_per_second, 2)), has_all
+
+
+def _pair(row: dict, clear_seq, occ_seq, root: Path) -> dict:
+    """Run the clear and the occluded sequence and add both runs' metrics to ``row``."""
+    m, found = _run(clear_seq, root / f"{row['sequence']}_clear", like=occ_seq)
+    row.update({f"{k}_clear": v for k, v in m.items()})
+    m, _ = _run(occ_seq, root / f"{row['sequence']}_occ", found=found)
+    row.update({f"{k}_occ": v for k, v in m.items()})
+    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    return row
 
 
 def variant(seq, kind: str, *, seed: int = 0):
@@ -81,38 +113,26 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="experiments/out/occlusion")
     ap.add_argument("--variants", action="store_true", help="also run the close-colour / light / dark variants")
+    ap.add_argument("--arm-seeds", default="0,1", help="seeds of the 2-link arms (default 0,1)")
+    ap.add_argument("--chain3-seeds", default="10,11", help="seeds of the 3-link chains (default 10,11)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    cases = [("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), [0, 1]),
-             ("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), [10, 11])]
+    arm = lambda s, o: robot_arm_2link(seed=s, occluder=o)  # noqa: E731
+    chain3 = lambda s, o: random_chain(3, seed=s, occluder=o)  # noqa: E731
+    cases = [("arm", arm, [int(x) for x in args.arm_seeds.split(",") if x]),
+             ("chain3", chain3, [int(x) for x in args.chain3_seeds.split(",") if x])]
+    root = Path(args.out)
     rows = []
     for name, make, seeds in cases:
         for s in (seeds[:1] if args.quick else seeds):
-            row = dict(sequence=f"{name}_s{s}")
-            occluded = make(s, True)
-            for occ in (False, True):
-                seq = occluded if occ else make(s, False)
-                m = _run(seq, Path(args.out) / f"{name}_s{s}_{'occ' if occ else 'clear'}",
-                         like=None if occ else occluded)
-                row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
-            rows.append(row)
-            print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+            rows.append(_pair(dict(sequence=f"{name}_s{s}"), make(s, False), make(s, True), root))
     if args.variants:
-        for name, make, s, kind in [("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), 10, "close"),
-                                    ("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), 0, "close"),
-                                    ("chain3", lambda s, o: random_chain(3, seed=s, occluder=o), 11, "light"),
-                                    ("arm", lambda s, o: robot_arm_2link(seed=s, occluder=o), 1, "dark")]:
-            row = dict(sequence=f"{name}_s{s}_{kind}")
+        for name, make, s, kind in [("chain3", chain3, 10, "close"), ("arm", arm, 0, "close"),
+                                    ("chain3", chain3, 11, "light"), ("arm", arm, 1, "dark")]:
             base = make(s, True)
             occ_seq = variant(base, kind)
             base.info["occluders"] = ()  # the same scene without its occluder
-            clear_seq = variant(base, kind)
-            for occ, seq in ((False, clear_seq), (True, occ_seq)):
-                m = _run(seq, Path(args.out) / f"{row['sequence']}_{'occ' if occ else 'clear'}",
-                         like=None if occ else occ_seq)
-                row.update({f"{k}_{'occ' if occ else 'clear'}": v for k, v in m.items()})
-            rows.append(row)
-            print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+            rows.append(_pair(dict(sequence=f"{name}_s{s}_{kind}"), variant(base, kind), occ_seq, root))
     # like decomposition.py: the default folder's table is experiments/out/occlusion.csv,
     # another --out folder gets its own (a trial run does not overwrite the reference table)
     path = Path("experiments/out/occlusion.csv") if args.out == ap.get_default("out") else Path(args.out) / "occlusion.csv"

@@ -195,6 +195,24 @@ def test_clear_frames_label_every_silhouette_pixel(seq, tmp_path):
         np.testing.assert_array_equal(lab > 0, masks[i])
 
 
+def test_a_separate_patch_no_part_reaches_is_not_labelled(seq, tmp_path):
+    """A patch of the silhouette apart from the object (a bright blotch of background taken
+    for object) gets no part, however far the labels' nearest-part rule reaches."""
+    masks = []
+    for i in range(3):
+        m = seq.labels[i] > 0
+        ys, xs = np.nonzero(m)
+        far = (slice(2, 14), slice(2, 14)) if ys.min() > 40 or xs.min() > 40 else (slice(-14, -2), slice(-14, -2))
+        m = m.copy()
+        m[far] = True
+        masks.append((m, far))
+    run_sequence(seq.frames[:3], tmp_path / "out", masks=[m for m, _ in masks], options=FAST, spacing=5.0)
+    for i, (m, far) in enumerate(masks):
+        lab = read_label(tmp_path / "out" / "labels" / f"{i:04d}.png")
+        assert not lab[far].any()
+        np.testing.assert_array_equal(lab > 0, (seq.labels[i] > 0))
+
+
 def test_failing_frame_keeps_earlier_outputs(seq, tmp_path):
     frames = seq.frames[:5].copy()
     frames[3] = 90  # a blank frame: no object

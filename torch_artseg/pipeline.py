@@ -54,6 +54,7 @@ from .io import (
 )
 from .io.appearance import OcclusionDetector
 from .io.silhouette import components as silhouette_components
+from .io.silhouette import components_touching
 from .io.results import SUMMARY_VERSION
 from .models.part import PartModel, contour_u_even, part_points
 from .segmentation.labels import capsules, label_pixels
@@ -527,8 +528,11 @@ def run_sequence(
                 if not merged:
                     # no occluder in the silhouette: all of it is the object, and a pixel
                     # that no capsule reaches (a bend the model follows only roughly)
-                    # still belongs to its nearest part
+                    # still belongs to its nearest part; a separate patch that no part
+                    # reaches (background taken for object) belongs to none
                     rest = visible & (near == 0)
+                    if rest.any():
+                        rest &= components_touching(visible, near > 0)
                     if rest.any():
                         labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]

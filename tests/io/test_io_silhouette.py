@@ -110,6 +110,8 @@ def test_errors(scene, shapes):
         Segmenter(deep_shadow_ratio=0.8)  # above shadow_ratio (0.6)
     with pytest.raises(ValueError, match="max_shadow_fraction"):
         Segmenter(max_shadow_fraction=1.0)
+    with pytest.raises(ValueError, match="rim_gap"):
+        Segmenter(rim_gap=-1.0)
 
 
 def test_faint_shaded_side_joins_the_object():
@@ -278,3 +280,75 @@ def test_the_deep_shadow_test_leaves_an_unshadowed_object_as_it_was(case, scene,
     deep = segment_foreground(img)
     shallow = segment_foreground(img, deep_shadow_ratio=None)
     assert (deep ^ shallow).sum() <= 0.005 * truth.sum()
+
+
+def test_keep_components_keeps_and_bridges_a_thin_strip_along_the_object():
+    """A thin strip (2 px) running 3 px beside a thick body (half-thickness 8) is part of it
+    (the shaded side beyond a band that looks like background); a blob as thick as the body
+    at the same distance, and a strip farther than a half-thickness away, are not."""
+    from torch_artseg.io.silhouette import _keep_components
+
+    body = np.zeros((80, 120), np.uint8)
+    body[30:47, 10:110] = 1  # 17 px thick: half-thickness about 8.5
+    strip = body.copy()
+    strip[26:28, 15:105] = 1  # 2 px thick, 3 px above it
+    kept, big = _keep_components(strip, 0.2, 1.0, bridge=True)
+    assert big == 17 * 100
+    assert kept[26:28, 15:105].all() and kept[28:30, 20:100].all()  # the strip and the band between
+    assert not kept[20:26].any() and not kept[28:30, :12].any()  # nothing beyond them
+    off, _ = _keep_components(strip, 0.2, 0.0)  # rim_gap 0: dropped as before
+    assert not off[:30].any()
+    blob = body.copy()
+    blob[10:27, 50:67] = 1  # as thick as the body, 3 px above it
+    assert not _keep_components(blob, 0.4, 1.0, bridge=True)[0][:30].any()
+    far = body.copy()
+    far[17:19, 15:105] = 1  # 12 px above: farther than the half-thickness
+    assert not _keep_components(far, 0.2, 1.0, bridge=True)[0][:30].any()
+
+
+def _side_lit_rod(seed, *, r=8.0, elev=40.0, obj=(0.62, 0.61, 0.77), bg=(0.35, 0.37, 0.45), ss=4):
+    """A capsule lit from the side: brighter than the background in the middle, darker on
+    its shaded side, whose colour is close to the background's hue."""
+    H, W = 120, 160
+    yy, xx = (np.mgrid[0:H * ss, 0:W * ss] + 0.5) / ss - 0.5
+    a, b = np.array([40.0, 50.0]), np.array([120.0, 50.0 + 80 * np.tan(0.3)])
+    u = (b - a) / np.linalg.norm(b - a)
+    n = np.array([-u[1], u[0]])
+    t = np.clip((xx - a[0]) * u[0] + (yy - a[1]) * u[1], 0, np.linalg.norm(b - a))
+    inside = np.hypot(xx - a[0] - t * u[0], yy - a[1] - t * u[1]) <= r
+    v = np.clip(((xx - a[0]) * n[0] + (yy - a[1]) * n[1]) / r, -1, 1)
+    e = np.radians(elev)
+    lam = np.clip(0.35 + 0.65 * (v * np.cos(e) + np.sqrt(1 - v * v) * np.sin(e) * 1.17), 0.15, 1.2)
+    img = np.where(inside[..., None], lam[..., None] * np.array(obj), np.array(bg)).astype(np.float32)
+    small = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    truth = cv2.resize(inside.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA) > 0.5
+    noisy = small + np.random.default_rng(seed).normal(0, 4 / 255, small.shape)
+    return np.clip(noisy * 255 + 0.5, 0, 255).astype(np.uint8), truth
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_side_lit_rods_shaded_side_is_not_cut_off(seed):
+    # its shading crosses the background's brightness: a band looks like background, the
+    # darker band beyond like a shadow, and the dark rim was cut off as a thin strip
+    img, truth = _side_lit_rod(seed)
+    on = segment_foreground(img)
+    off = segment_foreground(img, rim_gap=0.0)
+    assert (truth & ~off).sum() > 0.2 * truth.sum()
+    assert (truth & ~on).sum() < 0.1 * truth.sum()
+    assert (on & ~truth).sum() < 0.02 * truth.sum()
+
+
+def test_components_touching():
+    from torch_artseg.io.silhouette import components_touching
+
+    m = np.zeros((20, 30), bool)
+    m[2:8, 2:10] = True
+    m[12:18, 15:28] = True
+    seeds = np.zeros_like(m)
+    seeds[5, 5] = True
+    np.testing.assert_array_equal(components_touching(m, seeds), m & (np.arange(20)[:, None] < 10))
+    seeds[0, 0] = True  # outside the mask: no component
+    np.testing.assert_array_equal(components_touching(m, seeds), m & (np.arange(20)[:, None] < 10))
+    assert not components_touching(np.zeros_like(m), seeds).any()
+    with pytest.raises(ValueError, match="shape"):
+        components_touching(m, seeds[:5])

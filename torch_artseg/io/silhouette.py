@@ -102,10 +102,15 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     return (pad[1:-1, 1:-1] != 2).astype(np.uint8)
 
 
-def _keep_components(mask: np.ndarray, keep_ratio: float) -> tuple[np.ndarray, int]:
+def _keep_components(mask: np.ndarray, keep_ratio: float, gap: float = 0.0,
+                     bridge: bool = False) -> tuple[np.ndarray, int]:
     """Keep the largest 8-connected component and those with area >= keep_ratio * largest.
 
-    Returns the cleaned uint8 mask and the largest component's area (0 if none)."""
+    With ``gap > 0`` a smaller component that is a strip along the largest one (see
+    :func:`_strips`) within ``gap`` times its half-thickness (its distance transform's
+    maximum) is kept too, and with ``bridge`` the band between them is added (the pixels
+    within their separation, plus half a pixel, of both). Returns the cleaned uint8 mask
+    and the largest component's area (0 if none)."""
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
         return np.zeros_like(mask), 0
@@ -114,11 +119,59 @@ def _keep_components(mask: np.ndarray, keep_ratio: float) -> tuple[np.ndarray, i
     kept = np.flatnonzero(areas >= keep_ratio * big) + 1
     if len(kept) == n - 1:
         return (mask != 0).astype(np.uint8), big
-    if len(kept) == 1:
-        return (lab == kept[0]).astype(np.uint8), big
     keep = np.zeros(n, np.uint8)
     keep[kept] = 1
-    return keep[lab], big
+    main = lab == int(np.argmax(areas)) + 1
+    strips = _strips(main, lab, stats, keep, gap) if gap > 0.0 else []
+    for c, _ in strips:
+        keep[c] = 1
+    if len(kept) == 1 and not strips:
+        return main.astype(np.uint8), big
+    out = keep[lab]
+    if bridge and strips:
+        d_main = cv2.distanceTransform((~main).astype(np.uint8), cv2.DIST_L2, 3)
+        for c, sep in strips:
+            d_c = cv2.distanceTransform((lab != c).astype(np.uint8), cv2.DIST_L2, 3)
+            out[(d_main <= sep + 0.5) & (d_c <= sep + 0.5)] = 1
+    return out, big
+
+
+def _thickness(sel: np.ndarray) -> float:
+    """The half-thickness of the boolean region ``sel``: its largest distance to its outline."""
+    pad = cv2.copyMakeBorder(sel.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    return float(cv2.distanceTransform(pad, cv2.DIST_L2, 3).max())
+
+
+def _strips(main: np.ndarray, lab: np.ndarray, stats: np.ndarray, skip: np.ndarray,
+            gap: float) -> list[tuple[int, float]]:
+    """``(id, separation px)`` of the components of ``lab`` (with ``stats`` from
+    ``cv2.connectedComponentsWithStats``; ``skip (n,)`` nonzero: not a candidate) that are
+    strips along the boolean region ``main``: at least half their pixels within ``gap``
+    times its half-thickness ``h`` of it, at most half as thick, of area at least ``h**2``."""
+    x, y, w, h = cv2.boundingRect(main.astype(np.uint8))
+    if w == 0:
+        return []
+    hm = _thickness(main[y:y + h, x:x + w])
+    d = gap * hm
+    if d < 1.0:
+        return []
+    r = int(np.ceil(d)) + 1
+    H, W = lab.shape
+    x0, y0, x1, y1 = max(x - r, 0), max(y - r, 0), min(x + w + r, W), min(y + h + r, H)
+    win, mwin = lab[y0:y1, x0:x1], main[y0:y1, x0:x1]
+    dist = cv2.distanceTransform((~mwin).astype(np.uint8), cv2.DIST_L2, 3)
+    close = (dist <= d) & (win != 0) & ~mwin
+    out = []
+    for c in np.unique(win[close]):
+        c = int(c)
+        area = int(stats[c, cv2.CC_STAT_AREA])
+        mine = close & (win == c)
+        if skip[c] or area < hm * hm or 2 * int(np.count_nonzero(mine)) < area:
+            continue
+        cx, cy, cw, ch = (int(v) for v in stats[c, :4])
+        if _thickness(lab[cy:cy + ch, cx:cx + cw] == c) <= 0.5 * hm:
+            out.append((c, float(dist[mine].min())))
+    return out
 
 
 class Segmenter:
@@ -178,6 +231,16 @@ class Segmenter:
             background darkened: one between the rest of the object and the background that
             is more than half object as such a mix stays (a shadow next to the object has
             more shadow beyond it).
+        rim_gap: a component smaller than ``keep_ratio`` of the object that lies mostly
+            (half its pixels) within this many times the object's half-thickness ``h`` (the
+            largest distance from its largest component's pixels to its outline) of it,
+            is at most half as thick and has an area of at least ``h**2``, a strip along
+            it, is part of it, and the band
+            between them is filled (default 1.0; 0: off). A cylinder lit from the side can
+            be brighter than the background in the middle and darker at its shaded side:
+            where its shading crosses the background's brightness, a band of its pixels
+            looks like background (and the darker band beyond, of the background's hue,
+            like a cast shadow), which cut the shaded side off as a thin separate strip.
         local_background: correct the polynomial background locally (default True): its
             residual on this frame's background pixels is smoothed (normalised Gaussian
             convolution, sigma the object's largest half-width, at least 4 px) and added,
@@ -204,6 +267,7 @@ class Segmenter:
         local_background: bool = True,
         deep_shadow_ratio: float | None = 0.4,
         max_shadow_fraction: float = 1.0 / 3.0,
+        rim_gap: float = 1.0,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
@@ -238,6 +302,9 @@ class Segmenter:
             raise ValueError(f"max_shadow_fraction: expected a fraction in (0, 1), got {max_shadow_fraction}")
         self.deep_shadow_ratio = deep_shadow_ratio
         self.max_shadow_fraction = float(max_shadow_fraction)
+        if not rim_gap >= 0.0:
+            raise ValueError(f"rim_gap: expected >= 0, got {rim_gap}")
+        self.rim_gap = float(rim_gap)
         self.min_noise_threshold = float(min_noise_threshold)
         self.keep_ratio = float(keep_ratio)
         self.min_area = float(min_area)
@@ -570,7 +637,7 @@ class Segmenter:
             mask = self._grow_shaded(mask, score, img, bg, noise)
         if deep is not None:
             mask[deep] = 0  # the rim growths test shadow only down to shadow_ratio
-        mask, big = _keep_components(mask, self.keep_ratio)
+        mask, big = _keep_components(mask, self.keep_ratio, self.rim_gap, bridge=True)
         if self.fill_holes:
             mask = _fill_holes(mask)
         frac = float(cv2.countNonZero(mask)) / n_pix
@@ -596,9 +663,16 @@ class Segmenter:
         if not np.isfinite(t_mid):
             raise InputError(f"no object found in {what}: nothing differs from the background")
         t_low = max(self.min_noise_threshold, 0.5 * t_mid)
-        coarse = ((z > t_low) & ~shadow).astype(np.uint8)
-        coarse = cv2.morphologyEx(coarse, cv2.MORPH_OPEN, self._kernel3)
-        coarse, big = _keep_components(coarse, self.keep_ratio)
+        raw = ((z > t_low) & ~shadow).astype(np.uint8)
+        coarse = cv2.morphologyEx(raw, cv2.MORPH_OPEN, self._kernel3)
+        coarse, big = _keep_components(coarse, self.keep_ratio, self.rim_gap)
+        if self.rim_gap > 0.0 and big:
+            # a shaded side's dark rim, as thin as a pixel, does not survive the opening
+            n, lab, stats, _ = cv2.connectedComponentsWithStats(raw & (coarse == 0), connectivity=8)
+            if n > 1:
+                strips = _strips(coarse > 0, lab, stats, np.zeros(n, bool), self.rim_gap)
+                if strips:
+                    coarse[np.isin(lab, [c for c, _ in strips])] = 1
         if big < max(4, self.min_area * z.size):
             raise InputError(
                 f"no object found in {what}: the largest region that differs from the "
@@ -887,3 +961,20 @@ def components(mask: np.ndarray, *, min_fraction: float = 0.05) -> list[np.ndarr
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)
     return [lab == (k + 1) for k in order if areas[k] >= min_fraction * areas[order[0]]]
+
+
+def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """``bool (H, W)``: the 8-connected components of ``mask (H, W)`` that hold at least
+    one pixel of ``seeds (H, W)`` (e.g. the pieces of a silhouette that a part reaches,
+    leaving out a separate patch of background taken for object)."""
+    m = (np.asarray(mask) != 0).astype(np.uint8)
+    s = np.asarray(seeds) != 0
+    if m.ndim != 2 or s.shape != m.shape:
+        raise ValueError(f"mask, seeds: expected two (H, W) arrays of one shape, got {m.shape} and {s.shape}")
+    n, lab = cv2.connectedComponents(m, connectivity=8)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
+    hit = np.zeros(n, bool)
+    hit[np.unique(lab[s & (m > 0)])] = True
+    hit[0] = False
+    return hit[lab]
