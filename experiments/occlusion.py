@@ -9,8 +9,10 @@ the last quarter and over the occluded frames (for the clear run: the same frame
 and the pixels visible in the occluded run, like for like), the same over those
 occluded frames in which the clear run already has all its parts (a part cannot be
 labelled before its split: on a 3-link chain occluded while it first bends, most
-occluded frames come before the splits, with or without the occluder), and the
-fraction of occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (with
+occluded frames come before the splits, with or without the occluder), the same over
+the occluded frames in which both runs have all their parts (a split waits for its kink
+to be seen: a joint hidden by the occluder splits after it), and the fraction of
+occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (with
 ``--out DIR``: ``DIR/occlusion.csv``).
 
 ``--variants`` adds re-renderings of some sequences (same chain, motion and occluder
@@ -48,8 +50,9 @@ def _part_counts(out: Path, T: int) -> np.ndarray:
     return counts
 
 
-def _run(seq, root: Path, *, like=None, found=None) -> tuple[dict, np.ndarray]:
-    """Metrics of one run and the frames in which it has all its true parts.
+def _run(seq, root: Path, *, like=None, found=None):
+    """Metrics of one run, the frames ``(T,)`` in which it has all its true parts, and a
+    function giving its label accuracy on the occluded frames among some ``(T,)`` bool.
 
     ``like``: the occluded version of a clear ``seq``: its label accuracy on the
     occluded frames is then measured on the same frames and the same (visible there)
@@ -78,15 +81,20 @@ def _run(seq, root: Path, *, like=None, found=None) -> tuple[dict, np.ndarray]:
                 label_acc_occluded_frames=acc(np.nonzero(occluded)[0]),
                 occluded_frames_found=int((occluded & found).sum()),
                 label_acc_occluded_found=acc(np.nonzero(occluded & found)[0]),
-                occluder_labelled=round(leak, 4), fps=round(res.frames_per_second, 2)), has_all
+                occluder_labelled=round(leak, 4), fps=round(res.frames_per_second, 2)), has_all, \
+        lambda both: acc(np.nonzero(occluded & both)[0])
 
 
 def _pair(row: dict, clear_seq, occ_seq, root: Path) -> dict:
     """Run the clear and the occluded sequence and add both runs' metrics to ``row``."""
-    m, found = _run(clear_seq, root / f"{row['sequence']}_clear", like=occ_seq)
-    row.update({f"{k}_clear": v for k, v in m.items()})
-    m, _ = _run(occ_seq, root / f"{row['sequence']}_occ", found=found)
-    row.update({f"{k}_occ": v for k, v in m.items()})
+    m_clear, found, acc_clear = _run(clear_seq, root / f"{row['sequence']}_clear", like=occ_seq)
+    m_occ, has_all, acc_occ = _run(occ_seq, root / f"{row['sequence']}_occ", found=found)
+    both = found & has_all
+    for m, acc in ((m_clear, acc_clear), (m_occ, acc_occ)):
+        m["occluded_frames_both"] = int((both & occ_seq.occluder.reshape(len(both), -1).any(-1)).sum())
+        m["label_acc_occluded_both"] = acc(both)
+    row.update({f"{k}_clear": v for k, v in m_clear.items()})
+    row.update({f"{k}_occ": v for k, v in m_occ.items()})
     print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     return row
 
