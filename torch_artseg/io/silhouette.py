@@ -234,13 +234,14 @@ class Segmenter:
         rim_gap: a component smaller than ``keep_ratio`` of the object that lies mostly
             (half its pixels) within this many times the object's half-thickness ``h`` (the
             largest distance from its largest component's pixels to its outline) of it,
-            is at most half as thick and has an area of at least ``h**2``, a strip along
-            it, is part of it, and the band
-            between them is filled (default 1.0; 0: off). A cylinder lit from the side can
-            be brighter than the background in the middle and darker at its shaded side:
-            where its shading crosses the background's brightness, a band of its pixels
-            looks like background (and the darker band beyond, of the background's hue,
-            like a cast shadow), which cut the shaded side off as a thin separate strip.
+            is at most half as thick and has an area of at least ``h**2`` (a strip along
+            it) is part of it, and the band between them is filled (default 1.0; 0: off).
+            A cylinder lit from the side can be brighter than the background in the middle
+            and darker at its shaded side: where its shading crosses the background's
+            brightness, a band of its pixels looks like background (and the darker band
+            beyond, of the background's hue, like a cast shadow), which cut the shaded side
+            off as a thin separate strip (also before the coarse region's opening, which
+            erases a rim one pixel wide).
         local_background: correct the polynomial background locally (default True): its
             residual on this frame's background pixels is smoothed (normalised Gaussian
             convolution, sigma the object's largest half-width, at least 4 px) and added,
