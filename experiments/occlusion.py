@@ -52,7 +52,8 @@ def _part_counts(out: Path, T: int) -> np.ndarray:
 
 def _run(seq, root: Path, *, like=None, found=None):
     """Metrics of one run, the frames ``(T,)`` in which it has all its true parts, and a
-    function giving its label accuracy on the occluded frames among some ``(T,)`` bool.
+    function giving, for some frames ``(T,)`` bool, how many of them are occluded and the
+    run's label accuracy on those.
 
     ``like``: the occluded version of a clear ``seq``: its label accuracy on the
     occluded frames is then measured on the same frames and the same (visible there)
@@ -82,7 +83,7 @@ def _run(seq, root: Path, *, like=None, found=None):
                 occluded_frames_found=int((occluded & found).sum()),
                 label_acc_occluded_found=acc(np.nonzero(occluded & found)[0]),
                 occluder_labelled=round(leak, 4), fps=round(res.frames_per_second, 2)), has_all, \
-        lambda both: acc(np.nonzero(occluded & both)[0])
+        lambda frames: (int((occluded & frames).sum()), acc(np.nonzero(occluded & frames)[0]))
 
 
 def _pair(row: dict, clear_seq, occ_seq, root: Path) -> dict:
@@ -91,8 +92,7 @@ def _pair(row: dict, clear_seq, occ_seq, root: Path) -> dict:
     m_occ, has_all, acc_occ = _run(occ_seq, root / f"{row['sequence']}_occ", found=found)
     both = found & has_all
     for m, acc in ((m_clear, acc_clear), (m_occ, acc_occ)):
-        m["occluded_frames_both"] = int((both & occ_seq.occluder.reshape(len(both), -1).any(-1)).sum())
-        m["label_acc_occluded_both"] = acc(both)
+        m["occluded_frames_both"], m["label_acc_occluded_both"] = acc(both)
     row.update({f"{k}_clear": v for k, v in m_clear.items()})
     row.update({f"{k}_occ": v for k, v in m_occ.items()})
     print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)

@@ -161,12 +161,14 @@ def _strips(main: np.ndarray, lab: np.ndarray, stats: np.ndarray, skip: np.ndarr
     win, mwin = lab[y0:y1, x0:x1], main[y0:y1, x0:x1]
     dist = cv2.distanceTransform((~mwin).astype(np.uint8), cv2.DIST_L2, 3)
     close = (dist <= d) & (win != 0) & ~mwin
+    cand = np.unique(win[close])
+    # the cheap tests first: most candidates are specks of noise next to the object
+    cand = cand[(skip[cand] == 0) & (stats[cand, cv2.CC_STAT_AREA] >= hm * hm)]
     out = []
-    for c in np.unique(win[close]):
+    for c in cand:
         c = int(c)
-        area = int(stats[c, cv2.CC_STAT_AREA])
         mine = close & (win == c)
-        if skip[c] or area < hm * hm or 2 * int(np.count_nonzero(mine)) < area:
+        if 2 * int(np.count_nonzero(mine)) < int(stats[c, cv2.CC_STAT_AREA]):
             continue
         cx, cy, cw, ch = (int(v) for v in stats[c, :4])
         if _thickness(lab[cy:cy + ch, cx:cx + cw] == c) <= 0.5 * hm:
