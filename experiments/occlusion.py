@@ -19,6 +19,11 @@ occluder pixels labelled as a part. Writes ``experiments/out/occlusion.csv`` (wi
 path) that the generator does not draw: an occluder whose colour is close to the
 object's (``close``: a third of the way from the object's albedo to the occluder's
 drawn one), a lighter (``light``) and a darker (``dark``) background.
+
+``--late`` adds the paper's own case (seed Fig. 6: the occluder passes once the parts
+have been found): each 3-link chain re-rendered with its occluder (same shape, colour,
+size, duration, and crossing the same point of the same link at the same angle to it)
+moved to the end of the sequence, after every joint has bent by more than 15 degrees.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from decomposition import _read_png_labels, joint_errors, label_accuracy, rerend
 
 import dataclasses  # noqa: E402
 
-from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
+from torch_artseg.data import chain_vertices, random_chain, robot_arm_2link  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
@@ -116,11 +121,54 @@ def variant(seq, kind: str, *, seed: int = 0):
     return rerender(seq, background=bg, occluder=occs if len(occs) else None, seed=seed, name=f"{seq.name}_{kind}")
 
 
+def _chain_axes(seq) -> np.ndarray:
+    """``(T, K + 1, 2)`` the chain's vertices (its links' axes) in every frame."""
+    inf = seq.info
+    return chain_vertices(seq.lengths, seq.joint_angles, inf["base_xy"], inf["base_angle"])
+
+
+def late(seq, *, seed: int = 0):
+    """``(clear, occluded)``: ``seq`` re-rendered without and with its occluder moved to the
+    last frames of the sequence, the occluder crossing the same point of the same link at
+    the same angle to it (its own motion relative to the link kept)."""
+    (occ,) = seq.info["occluders"]
+    axes = _chain_axes(seq)
+    T, n = seq.frames.shape[0], occ.end_frame - occ.start_frame
+    start = T - 1 - n
+    # the bends must be past 15 degrees when the occluder comes (it comes after the splits)
+    q = np.abs(seq.joint_angles)
+    past = [int(np.argmax(q[:, j] > np.radians(15.0))) if (q[:, j] > np.radians(15.0)).any() else T
+            for j in range(q.shape[1])]
+    if start < max(past):
+        raise ValueError(f"{seq.name}: the occluder's {n} frames do not fit after the last bend "
+                         f"passes 15 degrees (frame {max(past)} of {T})")
+    t_old = (occ.start_frame + occ.end_frame - 1) // 2
+    mid = 0.5 * (np.asarray(occ.start_xy) + np.asarray(occ.end_xy))
+    a, b = axes[t_old, :-1], axes[t_old, 1:]
+    ab = b - a
+    f = np.clip(((mid - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    k = int(np.argmin(np.linalg.norm(a + f[:, None] * ab - mid, axis=-1)))
+    half = 0.5 * (np.asarray(occ.end_xy) - np.asarray(occ.start_xy))
+    t_new = (start + start + n - 1) // 2
+    a2, b2 = axes[t_new, k], axes[t_new, k + 1]
+    turn = np.arctan2(*(b2 - a2)[::-1]) - np.arctan2(*ab[k][::-1])
+    c, s = np.cos(turn), np.sin(turn)
+    half2 = np.array([c * half[0] - s * half[1], s * half[0] + c * half[1]])
+    target = a2 + f[k] * (b2 - a2)
+    moved = dataclasses.replace(occ, start_frame=start, end_frame=start + n,
+                                start_xy=tuple(float(v) for v in target - half2),
+                                end_xy=tuple(float(v) for v in target + half2), angle=float(occ.angle + turn))
+    name = f"{seq.name}_late"
+    return rerender(seq, occluder=None, seed=seed, name=name), rerender(seq, occluder=moved, seed=seed, name=name)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="experiments/out/occlusion")
     ap.add_argument("--variants", action="store_true", help="also run the close-colour / light / dark variants")
+    ap.add_argument("--late", action="store_true",
+                    help="also run the 3-link chains with the occluder passing after the splits")
     ap.add_argument("--arm-seeds", default="0,1", help="seeds of the 2-link arms (default 0,1)")
     ap.add_argument("--chain3-seeds", default="10,11", help="seeds of the 3-link chains (default 10,11)")
     args = ap.parse_args(argv)
@@ -134,6 +182,10 @@ def main(argv=None) -> int:
     for name, make, seeds in cases:
         for s in (seeds[:1] if args.quick else seeds):
             rows.append(_pair(dict(sequence=f"{name}_s{s}"), make(s, False), make(s, True), root))
+    if args.late:
+        for s in (cases[1][2][:1] if args.quick else cases[1][2]):
+            clear_seq, occ_seq = late(chain3(s, True))
+            rows.append(_pair(dict(sequence=f"chain3_s{s}_late"), clear_seq, occ_seq, root))
     if args.variants:
         for name, make, s, kind in [("chain3", chain3, 10, "close"), ("arm", arm, 0, "close"),
                                     ("chain3", chain3, 11, "light"), ("arm", arm, 1, "dark")]:
