@@ -352,3 +352,52 @@ def test_components_touching():
     assert not components_touching(np.zeros_like(m), seeds).any()
     with pytest.raises(ValueError, match="shape"):
         components_touching(m, seeds[:5])
+
+
+def _onto_a_blotch(shapes, seed, *, frames=8, amp=0.07, bg=(0.30, 0.32, 0.36)):
+    """A blue rod moving right onto a lighter, yellower blotch of the background (a smooth
+    bump of 10 px sigma that a quadratic cannot follow): frames and true masks."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    bump = np.exp(-((xx - 118) ** 2 + (yy - 62) ** 2) / (2 * 10.0**2))
+    back = np.array(bg) + amp * bump[..., None] * np.array([1.3, 1.0, 0.3])
+    out, truths = [], []
+    for t in range(frames):
+        inside = shapes["box"](40.0 + 50.0 * t / (frames - 1), 60.3, 22.0, 6.5, 0.05)
+        cov = shapes["coverage"](inside, h, w)[..., None]
+        img = back * (1 - cov) + np.array([0.2, 0.45, 0.8]) * cov + rng.normal(0, 4 / 255, (h, w, 3))
+        out.append(np.clip(np.rint(img * 255), 0, 255).astype(np.uint8))
+        truths.append(cov[..., 0] > 0.5)
+    return out, truths
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_background_memory_knows_a_blotch_the_object_moves_onto(shapes, seed):
+    frames, truths = _onto_a_blotch(shapes, seed)
+    extra = {}
+    for memory in (0, 8):
+        seg = Segmenter(background_memory=memory)
+        for f in frames:
+            mask = seg(f)
+        extra[memory] = (mask & ~truths[-1]).sum() / truths[-1].sum()
+        assert (truths[-1] & ~mask).sum() < 0.01 * truths[-1].sum()
+    assert extra[0] > 0.1  # the blotch next to the rod's end was taken for object
+    assert extra[8] < 0.03
+
+
+def test_background_memory_is_dropped_on_a_scene_change(shapes):
+    frames, _ = _onto_a_blotch(shapes, 0)
+    seg = Segmenter()
+    for f in frames:
+        seg(f)
+    assert seg._mem is not None
+    other, truths = _onto_a_blotch(shapes, 1, amp=0.0, bg=(0.55, 0.45, 0.3))  # another scene, no blotch
+    mask = seg(other[2])
+    assert iou(mask, truths[2]) >= 0.95
+
+
+@pytest.mark.parametrize("bad", [-1, True, 2.5])
+def test_background_memory_validation(bad):
+    with pytest.raises(ValueError, match="background_memory"):
+        Segmenter(background_memory=bad)

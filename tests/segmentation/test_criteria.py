@@ -134,3 +134,37 @@ def test_kink_profile_sees_both_joints_of_a_two_joint_bend():
     assert torch.all(prof[(y < -61.0 - hw) | (y > 61.0 + hw)] == -1.0)
     t0, y0 = kink_strength(pts, y + 1000.0, b1=-60.0, b2=60.0, half_length=85.0, half_width=hw)
     assert t0 == 0.0 and math.isnan(y0)
+
+
+def _bar(hw, ang, *, jitter=0.0, seed=0):
+    """Outline of a bar of half-width ``hw`` bent by ``ang`` at y = 0 (two straight halves),
+    ~1 px spacing, each point moved along the outline's normal by N(0, jitter) px."""
+    c, s = math.cos(ang), math.sin(ang)
+    out = _polyline([(-hw, -60), (hw, -60), (hw, 0), (hw + 60 * s, 60 * c),
+                     (-hw + 60 * s, 60 * c + 2 * hw * s / 2), (-hw, 0)])
+    if jitter:
+        g = torch.Generator().manual_seed(seed)
+        tang = torch.roll(out, -1, 0) - torch.roll(out, 1, 0)
+        nrm = torch.stack([-tang[:, 1], tang[:, 0]], -1) / tang.norm(dim=-1, keepdim=True)
+        out = out + jitter * torch.randn(out.shape[0], 1, generator=g, dtype=out.dtype) * nrm
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_the_wide_window_keeps_a_corner_and_averages_out_a_ragged_edge(seed):
+    hw = 8.0
+    one = SplitThresholds(kink_window_wide=None)
+    two = SplitThresholds()
+    # a straight bar with a ragged outline (0.2 px jitter): over one half-width its
+    # turning passes the 9 degree floor somewhere, over two it does not
+    ragged = _bar(hw, 0.0, jitter=0.2, seed=seed)
+    y = ragged[:, 1]
+    kw = dict(b1=-40.0, b2=40.0, half_length=60.0, half_width=hw)
+    t_one, _ = kink_strength(ragged, y, thresholds=one, **kw)
+    t_two, _ = kink_strength(ragged, y, thresholds=two, **kw)
+    assert t_one > math.radians(9)
+    assert t_two < math.radians(9) and t_two < 0.85 * t_one
+    # a 20 degree corner keeps its angle with both windows
+    bent = _bar(hw, math.radians(20), jitter=0.2, seed=seed)
+    t_c, _ = kink_strength(bent, bent[:, 1], thresholds=two, **kw)
+    assert t_c == pytest.approx(math.radians(20), abs=math.radians(3))

@@ -70,6 +70,8 @@ class _Full(NamedTuple):
     z: np.ndarray
     t_mid: float
     dilated: np.ndarray
+    poly: np.ndarray  # (h, w, 3) the polynomial background alone
+    shadow: np.ndarray  # (h, w) bool shadow flags
 
 
 def _otsu(values: np.ndarray, bins: int = 256) -> float:
@@ -250,6 +252,22 @@ class Segmenter:
             so that background structure a low-degree polynomial cannot follow (blotches,
             uneven light) neither counts as object nor inflates the noise scale that the
             thresholds are in units of; the object is then separated again.
+        background_memory: with ``local_background``, remember the background seen in
+            earlier frames (default 8; 0: off; for a fixed camera): each pixel classified
+            background (more than about 4 px from the object, not shadow, less different
+            than the contrast threshold) updates a running average of its colour (weight
+            1/``background_memory`` for the new frame), and where the object now comes
+            near or over a pixel seen before, that memory (smoothed over 1 px, scaled by
+            the frame's overall gain) replaces the local smoothing's guess where the two
+            differ by more than 2 noise units (blended from 1; the faint-edge growth follows
+            a smoothed difference, and a blotch that the guess misses by 1-3 noise units
+            joined the object; elsewhere the guess stands). The smoothing
+            learns only from pixels that hardly differ from the polynomial, so a blotch of
+            the background, lighter or of another hue, that the object moves onto was
+            taken for object. A pixel whose new colour differs from its memory by more than
+            4 noise units is remembered afresh; when more than 30 % of the remembered
+            pixels away from the object disagree (the camera moved, the light changed),
+            the memory is dropped.
     """
 
     def __init__(
@@ -271,6 +289,7 @@ class Segmenter:
         deep_shadow_ratio: float | None = 0.4,
         max_shadow_fraction: float = 1.0 / 3.0,
         rim_gap: float = 1.0,
+        background_memory: int = 8,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
@@ -308,6 +327,10 @@ class Segmenter:
         if not rim_gap >= 0.0:
             raise ValueError(f"rim_gap: expected >= 0, got {rim_gap}")
         self.rim_gap = float(rim_gap)
+        if isinstance(background_memory, bool) or not isinstance(background_memory, (int, np.integer)) \
+                or background_memory < 0:
+            raise ValueError(f"background_memory: expected an int >= 0, got {background_memory!r}")
+        self.background_memory = int(background_memory)
         self.min_noise_threshold = float(min_noise_threshold)
         self.keep_ratio = float(keep_ratio)
         self.min_area = float(min_area)
@@ -322,6 +345,8 @@ class Segmenter:
         """Forget the background model (the next frame is fitted from its border)."""
         self._coef: np.ndarray | None = None  # (K, 3)
         self._noise: np.ndarray | None = None  # (3,)
+        self._mem: np.ndarray | None = None  # (h, w, 3) remembered background colour
+        self._known: np.ndarray | None = None  # (h, w) float32, 1 where a background was seen
 
     def _prepare(self, h: int, w: int) -> None:
         if self._size == (w, h):
@@ -529,6 +554,7 @@ class Segmenter:
                 raise
             # The kept model may not fit this frame (scene cut): start again from it.
             fresh = True
+            self._mem = self._known = None
             self._init_model(img)
             try:
                 result = self._full(img, what)
@@ -541,7 +567,7 @@ class Segmenter:
         change = self._refit(
             "fit",
             np.ascontiguousarray(img[::step, ::step]),
-            np.ascontiguousarray(result.seg.background[::step, ::step]),
+            np.ascontiguousarray(result.poly[::step, ::step]),
             np.ascontiguousarray(result.z[::step, ::step]),
             np.ascontiguousarray(result.dilated[::step, ::step]),
             result.t_mid,
@@ -549,10 +575,29 @@ class Segmenter:
         if change > 10.0 and not fresh:
             # The scene changed (cut, strong lighting change): start again from the border.
             self._init_model(img)
+            self._mem = self._known = None
             result = self._full(img, what)
         elif change > 1.0:
             result = self._full(img, what)
+        if self.background_memory and self.local_background:
+            self._remember(img, result)
         return result.seg
+
+    def _remember(self, img: np.ndarray, result: _Full) -> None:
+        """Add this frame's background pixels to the memory (see ``background_memory``)."""
+        if self._mem is None:
+            self._mem = np.zeros_like(img)  # 0 where no background was seen
+            self._known = np.zeros(img.shape[:2], np.float32)
+        seen = (cv2.dilate(result.seg.mask.astype(np.uint8), self._kernel5, iterations=2) == 0) \
+            & ~result.shadow & (result.z < np.float32(result.t_mid))
+        wts = (1.0 / np.square(self._noise.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        diff = cv2.subtract(img, self._mem)
+        far = cv2.transform(cv2.multiply(diff, diff), wts) > np.float32(16.0)  # 4 noise units
+        fresh = seen & ((self._known == 0.0) | far)
+        avg = (seen & ~fresh).astype(np.uint8)
+        cv2.accumulateWeighted(img, self._mem, 1.0 / self.background_memory, mask=avg)
+        np.copyto(self._mem, img, where=fresh[..., None])
+        self._known[fresh] = 1.0
 
     def _init_model(self, img: np.ndarray) -> None:
         """Fit the background of a new scene: border band, then two refits on the
@@ -593,7 +638,7 @@ class Segmenter:
     def _full(self, img: np.ndarray, what: str) -> _Full:
         h, w = img.shape[:2]
         n_pix = h * w
-        bg = self._eval(self._coef)
+        bg = poly = self._eval(self._coef)
         noise = self._noise
         z, shadow = self._distance(img, bg, noise)
         coarse, t_mid, t_low = self._coarse(z, shadow, what)
@@ -656,7 +701,7 @@ class Segmenter:
             noise=noise.copy(),
             threshold=float(t_low),
         )
-        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5))
+        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow)
 
     def _coarse(self, z: np.ndarray, shadow: np.ndarray, what: str) -> tuple[np.ndarray, float, float]:
         """The object's coarse region (uint8, holes filled), the contrast threshold and
@@ -712,7 +757,8 @@ class Segmenter:
         corr = num / np.maximum(den, np.float32(1e-4))[..., None]
         if f > 1:
             corr = cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
-        bg2 = cv2.add(bg, corr.astype(np.float32))
+        corr = self._recall(img, bg, corr.astype(np.float32), keep)
+        bg2 = cv2.add(bg, corr)
         step = self._grids["fine"][0]
         sub = keep[::step, ::step]
         r = cv2.subtract(img, bg2)[::step, ::step][sub]
@@ -720,6 +766,36 @@ class Segmenter:
             return bg, self._noise
         _, mad = self._mad(r)
         return bg2, np.maximum(mad, self._noise_floor).astype(np.float32)
+
+    def _recall(self, img: np.ndarray, bg: np.ndarray, corr: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """The local correction ``corr (h, w, 3)`` with the remembered background blended in
+        where it is known (see ``background_memory``); ``keep``: this frame's background
+        pixels away from the object, on which the memory is checked."""
+        if self._mem is None or self._mem.shape[:2] != corr.shape[:2]:
+            return corr
+        step = self._grids["fine"][0]
+        check = keep[::step, ::step] & (self._known[::step, ::step] > 0)
+        gain = np.ones(3, np.float32)
+        if int(check.sum()) >= 50:
+            # the frame's overall gain against the remembered frames' (per channel)
+            m, f = self._mem[::step, ::step][check], img[::step, ::step][check]
+            gain = ((m * f).sum(0) / np.maximum((m * m).sum(0), 1e-12)).astype(np.float32)
+            d = (f - gain * m) / self._noise.reshape(1, 3)
+            if float((np.sqrt((d * d).sum(-1)) > 4.0).mean()) > 0.3:
+                self._mem = self._known = None  # the scene changed: forget it
+                return corr
+        # A normalised convolution (the memory is 0 where nothing was seen), trusted where
+        # it was seen (weight beta) and where it tells the local guess is wrong by more
+        # than a noise unit (fully from 2): elsewhere the guess stands as it was.
+        beta = cv2.GaussianBlur(self._known, (0, 0), 1.0)
+        num = cv2.GaussianBlur(self._mem, (0, 0), 1.0)
+        num *= (gain.reshape(1, 1, 3) / np.maximum(beta, np.float32(1e-3))[..., None])
+        delta = cv2.subtract(cv2.subtract(num, bg), corr)  # the memory's correction minus the guess
+        wts = (1.0 / np.square(self._noise.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        dz = cv2.sqrt(cv2.transform(cv2.multiply(delta, delta), wts))
+        wgt = beta * np.clip(dz - np.float32(1.0), 0.0, 1.0)
+        delta *= wgt[..., None]
+        return cv2.add(corr, delta)
 
     def _grow_faint(self, mask: np.ndarray, z: np.ndarray, score: np.ndarray, img: np.ndarray,
                     bg: np.ndarray) -> np.ndarray:

@@ -41,6 +41,12 @@ class SplitThresholds:
     kink_window: turning window, in half-widths; kink_min / kink_fraction: criterion 3 holds when
     the largest turning in the bending zone is ``>= max(kink_min, kink_fraction * |theta|)``.
     tip_margin: data within this many half-widths of the part's ends are not examined for kinks.
+    kink_window_wide: a second, wider turning window, in half-widths (default 2.0; None:
+    one window only): a datum's kink strength is the smaller of its turnings over both.
+    A corner turns the contour by its whole angle over either window; the jitter of a
+    noisy or ragged outline, which turned a straight edge by 6-10 degrees over one
+    half-width (about the 9-degree floor, so that any change to an elastic rod's silhouette
+    could split it), averages out over two.
     """
 
     error_ratio: float = 1.1
@@ -52,6 +58,7 @@ class SplitThresholds:
     kink_min: float = math.radians(9.0)
     kink_fraction: float = 0.5
     tip_margin: float = 1.5
+    kink_window_wide: float | None = 2.0
 
 
 class CriteriaReport(NamedTuple):
@@ -127,6 +134,8 @@ def kink_profile(points: Tensor, model_y: Tensor, *, b1: float, b2: float, half_
     """
     w = thresholds.kink_window * half_width
     turn = contour_turning(points, w).abs()
+    if thresholds.kink_window_wide is not None:
+        turn = torch.minimum(turn, contour_turning(points, thresholds.kink_window_wide * half_width).abs())
     lo = max(b1 - half_width, -half_length + thresholds.tip_margin * half_width)
     hi = min(b2 + half_width, half_length - thresholds.tip_margin * half_width)
     inside = (model_y >= lo) & (model_y <= hi)
