@@ -186,8 +186,8 @@ class Segmenter:
     as background, which is faster and more stable than starting afresh. A frame that
     the kept model does not explain (scene cut, lighting change) is refitted from its own
     border before an error is raised; :meth:`reset` forces that. Frames of another size
-    reset the model. About 5 ms per 320x240 frame once the model is set (first frame
-    about 25 ms).
+    reset the model. About 25-35 ms per 320x240 frame with all the options on (measured
+    on one core of a slow 2-core machine; the first frame more).
 
     Args (all keyword-only):
         degree: total degree of the background polynomial per channel (default 2:
