@@ -227,3 +227,22 @@ def test_fit_video(seq, tmp_path, capsys):
     validate_summary(s, image_size=(320, 240))
     assert s["frames"] == 3 and s["input"] == str(path)
     assert (tmp_path / "out" / "overlay" / "0002.png").is_file()
+
+
+def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, monkeypatch):
+    import torch_artseg.pipeline as pipeline
+
+    seen = []
+    real = pipeline.run_sequence
+
+    def spy(*args, segmenter=None, **kwargs):
+        seen.append(segmenter)
+        return real(*args, segmenter=segmenter, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_sequence", spy)
+    write_synthetic_frames(seq.frames[:3], tmp_path / "in")
+    for flag in ([], ["--moving-camera"]):
+        rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / f"out{len(flag)}"), "-q", *FAST, *flag])
+        assert rc == 0, capsys.readouterr().err
+    assert seen[0] is None  # the default segmenter (with its memory)
+    assert seen[1].background_memory == 0

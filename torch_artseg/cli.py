@@ -124,6 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--intrinsics", metavar="FILE.json", default=None,
                      help="pinhole intrinsics K for --camera perspective: a JSON 3x3 list "
                           "[[fx, s, cx], [0, fy, cy], [0, 0, 1]] (pixels) or {\"K\": [...]}")
+    fit.add_argument("--moving-camera", action="store_true",
+                     help="the camera moves: do not remember the background seen behind the object "
+                          "in earlier frames (by default a fixed camera is assumed, and a background "
+                          "blotch the object moves onto is known from before)")
     demo = sub.add_parser(
         "demo", parents=[common, tuning], help="run on a built-in synthetic sequence",
         description="Render a synthetic articulated sequence into DIR/frames, fit it into DIR, "
@@ -163,6 +167,15 @@ def _options(args, *, three_d: bool = False):
     return dataclasses.replace(Options(), **changes)
 
 
+def _segmenter(args):
+    """The frames' segmenter: the default one, or one without background memory."""
+    if not getattr(args, "moving_camera", False):
+        return None
+    from .io import Segmenter
+
+    return Segmenter(background_memory=0)
+
+
 def _run(frames, out: Path, args, masks=None):
     from tqdm import tqdm
 
@@ -172,7 +185,7 @@ def _run(frames, out: Path, args, masks=None):
                disable=args.quiet, leave=False, dynamic_ncols=True)
     try:
         return run_sequence(frames, out, masks=masks, options=_options(args), spacing=args.spacing,
-                            progress=lambda i, n: bar.update(1))
+                            progress=lambda i, n: bar.update(1), segmenter=_segmenter(args))
     finally:
         bar.close()
 
@@ -294,7 +307,7 @@ def _run_camera(frames, out: Path, args, camera, masks=None):
     try:
         return run_sequence_camera(frames, out, camera=camera, masks=masks,
                                    options=CameraOptions(tracker=_options(args)), spacing=args.spacing,
-                                   progress=lambda i, n: bar.update(1))
+                                   progress=lambda i, n: bar.update(1), segmenter=_segmenter(args))
     finally:
         bar.close()
 
