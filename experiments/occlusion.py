@@ -42,7 +42,7 @@ from decomposition import _read_png_labels, joint_errors, label_accuracy, rerend
 
 import dataclasses  # noqa: E402
 
-from torch_artseg.data import chain_vertices, random_chain, robot_arm_2link  # noqa: E402
+from torch_artseg.data import random_chain, robot_arm_2link  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
@@ -121,27 +121,20 @@ def variant(seq, kind: str, *, seed: int = 0):
     return rerender(seq, background=bg, occluder=occs if len(occs) else None, seed=seed, name=f"{seq.name}_{kind}")
 
 
-def _chain_axes(seq) -> np.ndarray:
-    """``(T, K + 1, 2)`` the chain's vertices (its links' axes) in every frame."""
-    inf = seq.info
-    return chain_vertices(seq.lengths, seq.joint_angles, inf["base_xy"], inf["base_angle"])
-
-
 def late(seq, *, seed: int = 0):
     """``(clear, occluded)``: ``seq`` re-rendered without and with its occluder moved to the
     last frames of the sequence, the occluder crossing the same point of the same link at
     the same angle to it (its own motion relative to the link kept)."""
     (occ,) = seq.info["occluders"]
-    axes = _chain_axes(seq)
+    axes = seq.link_axes
     T, n = seq.frames.shape[0], occ.end_frame - occ.start_frame
     start = T - 1 - n
     # the bends must be past 15 degrees when the occluder comes (it comes after the splits)
-    q = np.abs(seq.joint_angles)
-    past = [int(np.argmax(q[:, j] > np.radians(15.0))) if (q[:, j] > np.radians(15.0)).any() else T
-            for j in range(q.shape[1])]
-    if start < max(past):
+    bent = seq.bend_frame()  # (-1: never)
+    past = int(np.where(bent < 0, T, bent).max())
+    if start < past:
         raise ValueError(f"{seq.name}: the occluder's {n} frames do not fit after the last bend "
-                         f"passes 15 degrees (frame {max(past)} of {T})")
+                         f"passes 15 degrees (frame {past} of {T})")
     t_old = (occ.start_frame + occ.end_frame - 1) // 2
     mid = 0.5 * (np.asarray(occ.start_xy) + np.asarray(occ.end_xy))
     a, b = axes[t_old, :-1], axes[t_old, 1:]

@@ -432,7 +432,7 @@ class Segmenter:
 
     def _distance(self, img: np.ndarray, bg: np.ndarray, sigma: np.ndarray):
         """Normalised colour distance z and shadow flags, both (h, w), for images (h, w, 3)."""
-        wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        wts = _inverse_variance(sigma)
         diff = cv2.subtract(img, bg)
         z = cv2.sqrt(cv2.transform(cv2.multiply(diff, diff), wts))
         if self.shadow_ratio is None:
@@ -588,9 +588,10 @@ class Segmenter:
         if self._mem is None:
             self._mem = np.zeros_like(img)  # 0 where no background was seen
             self._known = np.zeros(img.shape[:2], np.float32)
-        seen = (cv2.dilate(result.seg.mask.astype(np.uint8), self._kernel5, iterations=2) == 0) \
-            & ~result.shadow & (result.z < np.float32(result.t_mid))
-        wts = (1.0 / np.square(self._noise.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        # (result.dilated is the mask dilated once: a second dilation keeps ~4 px away)
+        seen = (cv2.dilate(result.dilated, self._kernel5) == 0) & ~result.shadow \
+            & (result.z < np.float32(result.t_mid))
+        wts = _inverse_variance(self._noise)
         diff = cv2.subtract(img, self._mem)
         far = cv2.transform(cv2.multiply(diff, diff), wts) > np.float32(16.0)  # 4 noise units
         fresh = seen & ((self._known == 0.0) | far)
@@ -791,7 +792,7 @@ class Segmenter:
         num = cv2.GaussianBlur(self._mem, (0, 0), 1.0)
         num *= (gain.reshape(1, 1, 3) / np.maximum(beta, np.float32(1e-3))[..., None])
         delta = cv2.subtract(cv2.subtract(num, bg), corr)  # the memory's correction minus the guess
-        wts = (1.0 / np.square(self._noise.astype(np.float64))).astype(np.float32).reshape(1, 3)
+        wts = _inverse_variance(self._noise)
         dz = cv2.sqrt(cv2.transform(cv2.multiply(delta, delta), wts))
         wgt = beta * np.clip(dz - np.float32(1.0), 0.0, 1.0)
         delta *= wgt[..., None]
@@ -897,9 +898,15 @@ def _shadow_test(fb: np.ndarray, bb: np.ndarray, ff: np.ndarray, ratio: float) -
     return (alpha >= ratio) & (alpha <= 1.0) & chroma_ok
 
 
+def _inverse_variance(sigma: np.ndarray) -> np.ndarray:
+    """``(1, 3)`` float32 weights ``1 / sigma**2`` of a per-channel noise ``sigma (3,)``
+    (computed in float64), for squared colour distances in noise units."""
+    return (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+
+
 def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float) -> np.ndarray:
     """The shadow test for colours ``f, b (N, 3)`` (noise ``sigma (3,)``): ``(N,)`` bool."""
-    wts = (1.0 / np.square(sigma.astype(np.float64))).astype(np.float32).reshape(1, 3)
+    wts = _inverse_variance(sigma)
     return _shadow_test((f * b * wts).sum(-1), (b * b * wts).sum(-1) + np.float32(1e-12),
                         (f * f * wts).sum(-1), ratio)
 
