@@ -471,6 +471,52 @@ def test_project_restores_valid_ranges(dim):
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_zone_margin_keeps_the_bending_zone_from_the_ends(dim):
+    """``zone_margin (B, 2)``: the zone keeps that far from the -y and +y ends (on top of
+    ``min(2 w, L/2)``) and at least its length ``min(w, interior)``; margins leaving less
+    than that centre it in what they leave; zero margins are no margins."""
+    B = 4
+    m = PartModel(B, dim=dim, n_nodes=None, dtype=F64)
+    with torch.no_grad():
+        m.a1.fill_(5.0)
+        m.a2.fill_(50.0)  # L = 50, w = 5: the model's own interior is [-40, 40], zone length 5
+        m.b1.fill_(-45.0)
+        m.b2.fill_(-30.0)  # a zone pushed against the -y end
+        m.b0.fill_(0.01)
+    margin = torch.tensor([[0.0, 0.0], [30.0, 0.0], [0.0, 45.0], [60.0, 60.0]], dtype=F64)
+    m.set_zone_margin(margin)
+    m.project_()
+    b1, b2 = m.b1.detach(), m.b2.detach()
+    # item 0: no margin, the interior bound; item 1: 30 from the -y end
+    torch.testing.assert_close(b1[:2], torch.tensor([-40.0, -20.0], dtype=F64))
+    torch.testing.assert_close(b2[:2], torch.tensor([-30.0, -15.0], dtype=F64))
+    # item 2: 45 from the +y end (b2 <= 5); item 3: the margins overlap: a centred zone
+    torch.testing.assert_close(b1[2:], torch.tensor([-40.0, -2.5], dtype=F64))
+    torch.testing.assert_close(b2[2:], torch.tensor([-30.0, 2.5], dtype=F64))
+    # ... and no room for a bend: that part is straight, the others keep their bends
+    torch.testing.assert_close(m.b0.detach(), torch.tensor([0.01, 0.01, 0.01, 0.0], dtype=F64))
+    # zero margins are bitwise the model without margins
+    q = _params(3, dim, seed=21)
+    with torch.no_grad():
+        q.deformation.b1.mul_(3.0)
+        q.deformation.b2.mul_(3.0)
+    a, b = PartModel.from_params(q), PartModel.from_params(q)
+    b.set_zone_margin(torch.zeros(3, 2, dtype=F64))
+    a.project_()
+    b.project_()
+    for x, y in ((a.b1, b.b1), (a.b2, b.b2)):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    assert b.set_zone_margin(None).zone_margin is None
+    for bad, match in ((torch.zeros(3, dtype=F64), "zone_margin"), (torch.zeros(2, 2, dtype=F64), "zone_margin"),
+                       (torch.full((3, 2), -1.0, dtype=F64), ">= 0"),
+                       (torch.full((3, 2), math.nan, dtype=F64), "NaN|finite")):
+        with pytest.raises(ValueError, match=match):
+            b.set_zone_margin(bad)
+    with pytest.raises(TypeError, match="zone_margin.*dtype"):
+        b.set_zone_margin(torch.zeros(3, 2, dtype=torch.float32))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_max_squareness_bounds_eps_in_project(dim):
     q = _params(3, dim, seed=5)
     eps = torch.tensor([0.3, 1.4, 1.9], dtype=F64)

@@ -575,6 +575,52 @@ def test_joint_position_trusts_a_middle_link_little_along_its_axis():
     assert y > 43.9
 
 
+def test_zone_margins_keep_bends_away_from_joint_ends():
+    """Each end of a part that is a joint keeps its bending zone ``2 w + k w_n`` away
+    (``w_n`` the neighbour's half-width, ``k = joint_zone_margin``), established or not;
+    a free end keeps only the model's own margin; None: no margins. The fitted model
+    carries them, so its projection keeps the zone there."""
+    from torch_artseg.models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape
+    from torch_artseg.models.part import cat_params
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def part(pid, w):
+        return Part(pid, 1, 0, PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
+                                          Shape(one, w * one, 60 * one, None, 0.5 * one),
+                                          GlobalDeformation(0 * one, 0.01 * one, -55 * one, -45 * one), None))
+    widths = {2: 14.0, 4: 9.0, 5: 10.0}
+    for k in (1.0, 0.5):
+        tr = ArticulatedTracker(options=TrackerOptions(joint_zone_margin=k))
+        tr.parts = [part(pid, w) for pid, w in widths.items()]
+        # 2 (+y end) -- 4 (-y end), established; 4 (+y end) -- 5 (-y end), not yet
+        j1 = Joint(1, 2, 4, 0, torch.zeros(2, dtype=d), torch.zeros(2, dtype=d), established_frame=0)
+        j2 = Joint(2, 4, 5, 0, torch.zeros(2, dtype=d), torch.zeros(2, dtype=d))
+        tr.joints = [j1, j2]
+        ids = [2, 4, 5]
+        params = cat_params([tr.part(i).params for i in ids])
+        got = tr._zone_margins(ids, params)
+        want = torch.tensor([[0.0, 28 + 9 * k], [18 + 14 * k, 18 + 10 * k], [20 + 9 * k, 0.0]], dtype=d)
+        torch.testing.assert_close(got, want)
+        # a neighbour outside the fitted batch still counts
+        torch.testing.assert_close(tr._zone_margins([5], tr.part(5).params), want[2:])
+        model = PartModel.from_params(params, n_nodes=None).set_zone_margin(got)
+        model.project_()
+        L = 60.0
+        b1, b2 = model.b1.detach(), model.b2.detach()
+        assert float(b1[1]) >= -L + float(want[1, 0]) - 1e-9  # part 4's zone off both joint ends
+        assert float(b2[1]) <= L - float(want[1, 1]) + 1e-9
+        assert float(b1[2]) >= -L + float(want[2, 0]) - 1e-9
+    tr = ArticulatedTracker(options=TrackerOptions(joint_zone_margin=None))
+    tr.parts, tr.joints = [part(2, 14.0), part(4, 9.0)], [j1]
+    assert tr._zone_margins([2, 4], cat_params([tr.part(2).params, tr.part(4).params])) is None
+    assert ArticulatedTracker()._zone_margins([2], part(2, 14.0).params) is None  # no joints
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="joint_zone_margin"):
+            TrackerOptions(joint_zone_margin=bad)
+
+
 @pytest.mark.parametrize("hold", [True, False])
 def test_an_occluded_part_is_held_at_its_split_before_its_joint_is_established(hold, arm_contours):
     # behind an occluder that hides the far 65 % of the lower link right after the split,

@@ -26,7 +26,8 @@ import torch
 import torch.autograd.forward_ad as fwAD
 from torch import Tensor, nn
 
-from .._checks import check_finite, check_floating, check_positive, check_same_device_dtype, check_shape
+from .._checks import (check_finite, check_floating, check_positive, check_same_device_dtype, check_shape,
+                       check_tensor)
 from .._ops import rotate, sqnorm
 from ..geometry.deformations import _piecewise_bend, _taper, bending_zone, check_bending_params, piecewise_bend, taper
 from ..geometry.primitives import _superellipse, signed_power, superellipse, superquadric
@@ -374,6 +375,13 @@ class PartModel(nn.Module):
             square, never pointed: a pointed superellipse fitted to a part spanning
             links of unequal width describes the width profile, not the part's ends.
 
+    Attributes:
+        zone_margin: None (default) or ``(B, 2)``: per item, the least distance of the
+            bending zone from the part's ``-y`` and ``+y`` ends, kept by :meth:`project_`
+            on top of its own ``min(2 w, L/2)`` (e.g. where an end is a joint, whose
+            neighbour's outline a bend there would fit); a part whose margins leave no
+            room for its zone stays straight. Set with :meth:`set_zone_margin`.
+
     Defaults: unit ellipse (``a0 = 1, a1 = 0.5, a2 = 1, eps = 1``), no
     tapering, straight (``b0 = 0``), bending zone ``[-a2/3, a2/3]``, zero local
     displacements. Use :meth:`from_params` to build from a :class:`PartParams`.
@@ -385,6 +393,7 @@ class PartModel(nn.Module):
         if not 0.1 < max_squareness <= 2.0:
             raise ValueError(f"max_squareness: expected a value in (0.1, 2], got {max_squareness!r}")
         self.max_squareness = float(max_squareness)
+        self.zone_margin: Tensor | None = None
         if dim not in (2, 3):
             raise ValueError(f"dim: expected 2 or 3, got {dim}")
         if batch < 1:
@@ -451,6 +460,20 @@ class PartModel(nn.Module):
             if dst.shape != src.shape:
                 raise ValueError(f"set_params: expected shape {tuple(dst.shape)}, got {tuple(src.shape)}")
             dst.copy_(src)
+        return self
+
+    def set_zone_margin(self, margin: Tensor | None) -> "PartModel":
+        """Set :attr:`zone_margin`: ``(B, 2)`` least distances (>= 0, model units) of the
+        bending zone from the ``-y`` and ``+y`` ends, in the parameters' dtype and device;
+        None removes it. Takes effect at the next :meth:`project_`."""
+        if margin is not None:
+            check_tensor(margin, "zone_margin")
+            check_shape(margin, (self.batch_size, 2), "zone_margin")
+            check_same_device_dtype(self.a2, {"zone_margin": margin}, "the parameters")
+            check_finite(margin, "zone_margin")
+            if bool((margin < 0).any()):
+                raise ValueError(f"zone_margin: expected values >= 0, got minimum {float(margin.min()):.6g}")
+        self.zone_margin = margin
         return self
 
     @classmethod
@@ -562,8 +585,10 @@ class PartModel(nn.Module):
         and the bending zone ``b1 <= b2`` stays in the part's interior: at least
         ``min(2 w, L/2)`` from either end (``L = a0 a2`` the half-length, ``w =
         a0 a1`` the half-width), so that a bend is never absorbed by the rounded
-        ends, and at least ``w`` long (a zone of zero length could not bend). Called
-        by the fitter after each step.
+        ends, and at least ``w`` long (a zone of zero length could not bend); with a
+        :attr:`zone_margin`, also that far from each end; where the margins leave less
+        than the zone's length, the part does not bend (``b0 = 0``; its zone is centred
+        in what they leave, within the interior). Called by the fitter after each step.
         """
         for a in (self.a0, self.a1, self.a2, self.a3):
             if a is not None:
@@ -572,13 +597,23 @@ class PartModel(nn.Module):
         self.taper.clamp_(-0.9, 0.9)
         L = self.a0 * self.a2
         inner = L - torch.minimum(2.0 * self.a0 * self.a1, 0.5 * L)
-        self.b1.copy_(torch.maximum(torch.minimum(self.b1, inner), -inner))
-        self.b2.copy_(torch.maximum(torch.minimum(self.b2, inner), self.b1))
         # a zone of zero length cannot bend (the angle b0 (b2 - b1) and its gradient in b0
         # vanish): keep it at least a half-width long (or the whole interior, if shorter)
         m = torch.minimum(self.a0 * self.a1, inner)
+        lo, hi = -inner, inner
+        if self.zone_margin is not None:
+            lo = torch.maximum(lo, self.zone_margin[:, 0] - L)
+            hi = torch.minimum(hi, L - self.zone_margin[:, 1])
+            # margins that leave less than the zone's length: centre it in what they leave
+            centre = torch.maximum(torch.minimum(0.5 * (lo + hi), inner - 0.5 * m), -inner + 0.5 * m)
+            tight = (hi - lo) < m
+            lo = torch.where(tight, centre - 0.5 * m, lo)
+            hi = torch.where(tight, centre + 0.5 * m, hi)
+            self.b0.masked_fill_(tight, 0.0)  # no room left for a bend: the part is straight
+        self.b1.copy_(torch.maximum(torch.minimum(self.b1, hi), lo))
+        self.b2.copy_(torch.maximum(torch.minimum(self.b2, hi), self.b1))
         mid = 0.5 * (self.b1 + self.b2)
-        mid = torch.maximum(torch.minimum(mid, inner - 0.5 * m), -inner + 0.5 * m)
+        mid = torch.maximum(torch.minimum(mid, hi - 0.5 * m), lo + 0.5 * m)
         short = (self.b2 - self.b1) < m
         self.b1.copy_(torch.where(short, mid - 0.5 * m, self.b1))
         self.b2.copy_(torch.where(short, mid + 0.5 * m, self.b2))

@@ -101,6 +101,18 @@ class TrackerOptions:
     rounded or square, never pointed; a single part over a thin, a wide and a thin link
     otherwise fits a pointed shape whose ends overshoot the data, and its children inherit
     them; see :class:`~torch_artseg.models.part.PartModel`).
+    joint_zone_margin: a part's bending zone keeps at least ``2 w + joint_zone_margin *
+    w_n`` from each of its ends that is a joint, established or not (``w`` its
+    half-width, ``w_n`` the neighbour's; default 2.0; None: only the model's own ``min(2
+    w, L/2)``); a part whose margins leave no room for its zone (a short middle link)
+    stays straight. Near a joint the silhouette is the union of both parts (a wide link's
+    round end covers its narrow neighbour's end), and a part bending there fits its
+    neighbour's outline and turns the end-zone frame that carries the joint: on the
+    second renderer's 3-link chains of seed 43 a narrow middle link next to a wide one
+    bent 10 degrees at its hidden end and carried the joint 5 px off. Over the 37
+    synthetic development, held-out and box sequences the sum of the joints' median
+    errors went from 38.5 to 28 px (1.0: 35 px), on the second renderer's 48 from 121 to
+    77 px.
     bending_stiffness: the bending energy ``0.5 k (L theta)^2`` per unit of data weight
     of the first part (``L`` its half-length, ``theta`` its bending angle; default 0.002);
     child_bending_stiffness: the same for the parts born of a split (default 0.008, 4
@@ -191,6 +203,7 @@ class TrackerOptions:
     section_frames: int = 5
     section_guard: float | None = 1.5
     max_squareness: float = 1.0
+    joint_zone_margin: float | None = 2.0
     bending_stiffness: float = 0.002
     child_bending_stiffness: float = 0.008
     gate_prob: float | None = 0.999
@@ -217,6 +230,10 @@ class TrackerOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        v = self.joint_zone_margin
+        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                  and math.isfinite(v) and v >= 0):
+            raise ValueError(f"joint_zone_margin: expected None or a finite number >= 0, got {v!r}")
 
 
 @dataclass
@@ -501,6 +518,7 @@ class ArticulatedTracker:
         N = points.shape[0]
         data = points.unsqueeze(0).expand(K, N, 2)
         model = PartModel.from_params(init, n_nodes=None, max_squareness=o.max_squareness)
+        model.set_zone_margin(self._zone_margins(ids, init))
         if u_s is None:
             u_s = contour_u_even(init.shape, o.n_samples)
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
@@ -545,6 +563,29 @@ class ArticulatedTracker:
         if o.section_guard is not None and self._guard_sections(ids, rms):
             return self._fit(points, init, ids, accept, occluded=occluded, u_s=u_s)
         return model, weights, rms
+
+    def _zone_margins(self, ids: list[int], params: PartParams) -> Tensor | None:
+        """``(K, 2)`` least distances of the bending zones of parts ``ids`` (with parameters
+        ``params``) from their ``-y`` and ``+y`` ends: ``2 w + joint_zone_margin * w_n``
+        at an end that is a joint (``w``, ``w_n`` the half-widths of the part and of its
+        neighbour there), 0 elsewhere; None without joints or margin."""
+        k = self.options.joint_zone_margin
+        if k is None or not self.joints:
+            return None
+        t = params.pose.translation
+        w = params.half_width().detach()
+        margin = torch.zeros(len(ids), 2, dtype=t.dtype, device=t.device)
+        index = {pid: i for i, pid in enumerate(ids)}
+        for j in self.joints:
+            for pid, other in ((j.a, j.b), (j.b, j.a)):
+                i = index.get(pid)
+                if i is None:
+                    continue
+                i_other = index.get(other)
+                w_n = w[i_other] if i_other is not None else self.part(other).params.half_width()[0]
+                end = 0 if j.side_of(pid) < 0 else 1
+                margin[i, end] = torch.maximum(margin[i, end], 2.0 * w[i] + k * w_n)
+        return margin
 
     def _guard_sections(self, ids: list[int], rms: Tensor) -> bool:
         """Hold for good the cross-section of each part still adapting it whose error of
