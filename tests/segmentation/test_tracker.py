@@ -621,13 +621,16 @@ def test_zone_margins_keep_bends_away_from_joint_ends():
             TrackerOptions(joint_zone_margin=bad)
 
 
-@pytest.mark.parametrize("hold", [True, False])
-def test_an_occluded_part_is_held_at_its_split_before_its_joint_is_established(hold, arm_contours):
+@pytest.mark.parametrize("hold, margin", [(True, 2.0), (True, None), (False, None)])
+def test_an_occluded_part_is_held_at_its_split_before_its_joint_is_established(hold, margin, arm_contours):
     # behind an occluder that hides the far 65 % of the lower link right after the split,
     # before the joint has turned enough to be established: the split's kink holds the
     # lower part at the joint; without it the part slides along its axis onto its neighbour
+    # (the hold is shown alone, without joint_zone_margin, which by itself keeps the part
+    # straight at the joint and so reduces the slide: 5.5 px instead of 6 and more)
     seq, pts = arm_contours
-    tr = ArticulatedTracker(options=TrackerOptions(hold_unestablished=hold, swing_coasting=hold))
+    tr = ArticulatedTracker(options=TrackerOptions(hold_unestablished=hold, swing_coasting=hold,
+                                                   joint_zone_margin=margin))
     split, worst = None, 0.0
     for t in range(40):
         p = pts[t].numpy()
