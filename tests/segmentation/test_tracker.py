@@ -621,7 +621,7 @@ def test_zone_margins_keep_bends_away_from_joint_ends():
             TrackerOptions(joint_zone_margin=bad)
 
 
-@pytest.mark.parametrize("hold, margin", [(True, 2.0), (True, None), (False, None)])
+@pytest.mark.parametrize("hold, margin", [(True, 1.5), (True, None), (False, None)])
 def test_an_occluded_part_is_held_at_its_split_before_its_joint_is_established(hold, margin, arm_contours):
     # behind an occluder that hides the far 65 % of the lower link right after the split,
     # before the joint has turned enough to be established: the split's kink holds the

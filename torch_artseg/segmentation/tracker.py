@@ -103,7 +103,7 @@ class TrackerOptions:
     them; see :class:`~torch_artseg.models.part.PartModel`).
     joint_zone_margin: a part's bending zone keeps at least ``2 w + joint_zone_margin *
     w_n`` from each of its ends that is a joint, established or not (``w`` its
-    half-width, ``w_n`` the neighbour's; default 2.0; None: only the model's own ``min(2
+    half-width, ``w_n`` the neighbour's; default 1.5; None: only the model's own ``min(2
     w, L/2)``); a part whose margins leave no room for its zone (a short middle link)
     stays straight. Near a joint the silhouette is the union of both parts (a wide link's
     round end covers its narrow neighbour's end), and a part bending there fits its
@@ -111,8 +111,9 @@ class TrackerOptions:
     second renderer's 3-link chains of seed 43 a narrow middle link next to a wide one
     bent 10 degrees at its hidden end and carried the joint 5 px off. Over the 37
     synthetic development, held-out and box sequences the sum of the joints' median
-    errors went from 38.5 to 28 px (1.0: 35 px), on the second renderer's 48 from 121 to
-    77 px.
+    errors went from 38.5 to 32 px, on the second renderer's 48 from 121 to 84 px (2.0:
+    28 and 77 px, but a wide-thin-wide chain's second joint was then not found: the thin
+    middle link's margins reached past it).
     bending_stiffness: the bending energy ``0.5 k (L theta)^2`` per unit of data weight
     of the first part (``L`` its half-length, ``theta`` its bending angle; default 0.002);
     child_bending_stiffness: the same for the parts born of a split (default 0.008, 4
@@ -203,7 +204,7 @@ class TrackerOptions:
     section_frames: int = 5
     section_guard: float | None = 1.5
     max_squareness: float = 1.0
-    joint_zone_margin: float | None = 2.0
+    joint_zone_margin: float | None = 1.5
     bending_stiffness: float = 0.002
     child_bending_stiffness: float = 0.008
     gate_prob: float | None = 0.999
