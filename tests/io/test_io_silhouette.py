@@ -401,3 +401,42 @@ def test_background_memory_is_dropped_on_a_scene_change(shapes):
 def test_background_memory_validation(bad):
     with pytest.raises(ValueError, match="background_memory"):
         Segmenter(background_memory=bad)
+
+
+def _textured_sequence(seed, *, frames=10, h=240, w=320, texture=0.05):
+    """A rod swinging over a background of a gradient, blotches and fine texture (noise of
+    2 px correlation, ``texture`` in amplitude): frames, true masks and the true background."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    ang, level = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 0.7)
+    grad = level + 0.15 * ((xx - w / 2) * np.cos(ang) + (yy - h / 2) * np.sin(ang)) / w
+    blotches = cv2.resize(rng.normal(0, 1, (6, 8)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    fine = cv2.resize(rng.normal(0, 1, (h // 2, w // 2)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    back = (grad + 0.05 * blotches)[..., None] * rng.uniform(0.6, 1.0, 3) + texture * fine[..., None]
+    obj = rng.uniform(0.05, 0.3, 3) if level > 0.5 else rng.uniform(0.6, 0.95, 3)
+    out = []
+    for t in range(frames):
+        a = 0.3 * np.sin(2 * np.pi * t / frames)
+        c, s = np.cos(a), np.sin(a)
+        u = (xx - w / 2 - 10 * c) * c + (yy - h / 2) * s
+        v = -(xx - w / 2 - 10 * c) * s + (yy - h / 2) * c
+        cov = cv2.GaussianBlur(((np.abs(u) <= 40) & (np.abs(v) <= 8)).astype(np.float64), (0, 0), 0.7)[..., None]
+        img = back * (1 - cov) + obj * cov + rng.normal(0, 4 / 255, (h, w, 3))
+        out.append((np.clip(np.rint(img * 255), 0, 255).astype(np.uint8), cov[..., 0] > 0.5, back))
+    return out
+
+
+@pytest.mark.parametrize("seed", [4, 7])
+def test_background_does_not_drift_on_a_textured_background(seed):
+    """The locally corrected background learns from the pixels not flagged as shadow (the
+    brighter half of a fine texture); the polynomial carried to the next frame is refitted
+    on pixels chosen by their distance to the polynomial itself, so that bias does not pile
+    up frame after frame (it rose by about a noise sigma in ten frames on these seeds)."""
+    sigma = 4.0  # the rendered sensor noise, grey levels
+    bias = []
+    seg = Segmenter()
+    for img, truth, back in _textured_sequence(seed):
+        r = seg.segment(img)
+        bias.append(255 * float((r.background[~truth] - back[~truth]).mean()))
+        assert (truth & ~r.mask).sum() < 0.05 * truth.sum()
+    assert max(bias) - bias[0] < 0.4 * sigma, bias

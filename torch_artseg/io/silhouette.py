@@ -72,6 +72,8 @@ class _Full(NamedTuple):
     dilated: np.ndarray
     poly: np.ndarray  # (h, w, 3) the polynomial background alone
     shadow: np.ndarray  # (h, w) bool shadow flags
+    z_poly: np.ndarray  # (h, w) the distance to the polynomial alone, in its noise units
+    t_poly: float  # the contrast threshold on z_poly
 
 
 def _otsu(values: np.ndarray, bins: int = 256) -> float:
@@ -562,15 +564,21 @@ class Segmenter:
                 self.reset()
                 raise
         # Refit the model on this frame's background, for the next frame (and for this
-        # one again if the background changed noticeably, e.g. a lighting change).
+        # one again if the background changed noticeably, e.g. a lighting change). The
+        # pixels it is refitted on are chosen by their distance to the polynomial itself,
+        # not to the locally corrected background: that correction learns from pixels not
+        # flagged as shadow, i.e. brighter than the polynomial near it, and a polynomial
+        # refitted to the pixels near it rose by a fraction of the noise every frame (on
+        # a textured background the whole frame was flagged shadow after 5 frames and the
+        # texture around the object taken for object).
         step = self._grids["fit"][0]
         change = self._refit(
             "fit",
             np.ascontiguousarray(img[::step, ::step]),
             np.ascontiguousarray(result.poly[::step, ::step]),
-            np.ascontiguousarray(result.z[::step, ::step]),
+            np.ascontiguousarray(result.z_poly[::step, ::step]),
             np.ascontiguousarray(result.dilated[::step, ::step]),
-            result.t_mid,
+            result.t_poly,
         )
         if change > 10.0 and not fresh:
             # The scene changed (cut, strong lighting change): start again from the border.
@@ -643,6 +651,7 @@ class Segmenter:
         noise = self._noise
         z, shadow = self._distance(img, bg, noise)
         coarse, t_mid, t_low = self._coarse(z, shadow, what)
+        z_poly, t_poly = z, t_mid
         if self.local_background:
             # (the correction leaves out what differs clearly from the background, a deep
             # cast shadow too: that is taken out of the object once, after it)
@@ -702,7 +711,7 @@ class Segmenter:
             noise=noise.copy(),
             threshold=float(t_low),
         )
-        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow)
+        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow, z_poly, t_poly)
 
     def _coarse(self, z: np.ndarray, shadow: np.ndarray, what: str) -> tuple[np.ndarray, float, float]:
         """The object's coarse region (uint8, holes filled), the contrast threshold and
