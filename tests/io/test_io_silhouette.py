@@ -440,3 +440,54 @@ def test_background_does_not_drift_on_a_textured_background(seed):
         bias.append(255 * float((r.background[~truth] - back[~truth]).mean()))
         assert (truth & ~r.mask).sum() < 0.05 * truth.sum()
     assert max(bias) - bias[0] < 0.4 * sigma, bias
+
+
+def _rod_and_a_light_blotch(shapes, seed, *, frames=1, sharp=False):
+    """A rod on a gradient background with a light, smooth bump (sigma 14 px) at the
+    bottom border that a quadratic cannot follow; with ``sharp`` a disk of about the bump's
+    size and contrast, a separate object with a sharp edge, instead."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    back = (0.32 + 0.08 * xx / w)[..., None] * np.array([1.0, 0.93, 0.8])
+    bump = np.exp(-((xx - 70) ** 2 + (yy - h) ** 2) / (2 * 14.0**2))[..., None]
+    obj = np.array([0.2, 0.45, 0.85])
+    out = []
+    for t in range(frames):
+        rod = shapes["coverage"](shapes["box"](80.0 + 2 * t, 40.3, 50.0, 9.0, 0.2), h, w)[..., None]
+        if sharp:
+            disk = shapes["coverage"](shapes["disk"](70.0, h - 1.0, 20.0), h, w)[..., None]
+            img = back + 0.4 * disk * np.array([1.0, 0.93, 0.8])
+        else:
+            img = back + 0.4 * bump * np.array([1.0, 0.93, 0.8])
+        img = img * (1 - rod) + obj * rod + rng.normal(0, 4 / 255, (h, w, 3))
+        out.append((np.clip(np.rint(img * 255), 0, 255).astype(np.uint8), rod[..., 0] > 0.5))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_light_blotch_with_a_soft_outline_is_not_object(shapes, seed):
+    """Dropped on the first frame, the blotch is remembered as background, all of it: had
+    only its fringe (below the contrast threshold) been remembered, the memory would have
+    given it a sharp outline on the next frames, and it would have come back."""
+    frames = _rod_and_a_light_blotch(shapes, seed, frames=10)
+    for soft_edge in (None, 0.5):
+        seg = Segmenter(soft_edge=soft_edge)
+        extra = []
+        for img, truth in frames:
+            mask = seg(img)
+            extra.append((mask & ~truth).sum() / truth.sum())
+            assert (truth & ~mask).sum() < 0.02 * truth.sum()
+        if soft_edge is None:
+            assert min(extra) > 0.2  # the blotch is taken for a second object
+        else:
+            assert max(extra) < 0.02
+    # a separate object of the same size and contrast with a sharp edge is kept
+    (img, truth), = _rod_and_a_light_blotch(shapes, seed, sharp=True)
+    mask = Segmenter().segment(img).mask
+    assert (mask & ~truth).sum() > 0.8 * np.pi * 20.0**2 / 2
+
+
+def test_soft_edge_validation():
+    with pytest.raises(ValueError, match="soft_edge"):
+        Segmenter(soft_edge=0.0)

@@ -21,7 +21,8 @@ Algorithm (:class:`Segmenter`):
    typical contrast (iterated ``t = median(z | z > t) / 2``), never below a noise bound.
    Low-contrast blurred shadows thus stay background.
 5. Morphological opening, largest connected component (and components at least
-   ``keep_ratio`` times its area), holes filled.
+   ``keep_ratio`` times its area, unless their outline is as soft as a blotch's), holes
+   filled.
 6. Sub-pixel score: ``z`` divided by the *local* contrast of the object (a normalised
    Gaussian average of ``z`` over the object's interior), so that ``0.5`` sits at the
    middle of each blurred edge whatever the object's local colour. The final mask is
@@ -74,6 +75,7 @@ class _Full(NamedTuple):
     shadow: np.ndarray  # (h, w) bool shadow flags
     z_poly: np.ndarray  # (h, w) the distance to the polynomial alone, in its noise units
     t_poly: float  # the contrast threshold on z_poly
+    soft: np.ndarray | None  # (h, w) bool: components dropped as blotches, or None
 
 
 def _otsu(values: np.ndarray, bins: int = 256) -> float:
@@ -144,6 +146,38 @@ def _thickness(sel: np.ndarray) -> float:
     """The half-thickness of the boolean region ``sel``: its largest distance to its outline."""
     pad = cv2.copyMakeBorder(sel.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     return float(cv2.distanceTransform(pad, cv2.DIST_L2, 3).max())
+
+
+def _drop_soft(mask: np.ndarray, z: np.ndarray, t: float, factor: float) -> np.ndarray:
+    """``mask`` (uint8 0/1) without the components, other than the largest, whose outline
+    rises more slowly than an object's edge: their edge width ``t / g`` (``g``: the median,
+    along their outline, of the gradient of ``z`` smoothed over 1 px, in noise units per
+    px; the image border is not outline) is more than ``factor`` times the largest
+    component's half-thickness."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 2:
+        return mask
+    main = int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) + 1
+    limit = factor * _thickness(lab == main)
+    h, w = mask.shape
+    out = mask
+    for c in range(1, n):
+        if c == main:
+            continue
+        x, y, bw, bh = (int(v) for v in stats[c, :4])
+        x0, y0, x1, y1 = max(0, x - 3), max(0, y - 3), min(w, x + bw + 3), min(h, y + bh + 3)
+        sel = (lab[y0:y1, x0:x1] == c).astype(np.uint8)
+        edge = (sel > 0) & (cv2.erode(sel, np.ones((3, 3), np.uint8)) == 0)
+        if not edge.any():
+            continue
+        zs = cv2.GaussianBlur(z[y0:y1, x0:x1], (0, 0), 1.0)
+        grad = cv2.magnitude(cv2.Sobel(zs, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(zs, cv2.CV_32F, 0, 1, ksize=3))
+        g = float(np.median(grad[edge])) / 8.0  # (the 3x3 Sobel kernel's gain is 8)
+        if t > limit * g:
+            if out is mask:
+                out = mask.copy()
+            out[y0:y1, x0:x1][sel > 0] = 0
+    return out
 
 
 def _strips(main: np.ndarray, lab: np.ndarray, stats: np.ndarray, skip: np.ndarray,
@@ -270,6 +304,17 @@ class Segmenter:
             4 noise units is remembered afresh; when more than 30 % of the remembered
             pixels away from the object disagree (the camera moved, the light changed),
             the memory is dropped.
+        soft_edge: a component other than the largest whose outline rises more slowly
+            than an object's edge is a smooth variation of the background (a light blotch
+            the polynomial and the local correction did not follow), not another object,
+            and is dropped (default 0.5; None: off). Its edge width is the low threshold
+            divided by the median slope of the distance (smoothed over 1 px) along its
+            outline, the image border left out; it is soft when that width is more than
+            ``soft_edge`` times the largest component's half-thickness. An object's edge
+            rises within its blur (about 0.1 of its half-thickness on the project's
+            sequences), a blotch's over its own size (0.56-1.2 of the object's); dropped,
+            it is remembered as background (``background_memory``), and the object moving
+            onto it later is not grown into it.
     """
 
     def __init__(
@@ -292,6 +337,7 @@ class Segmenter:
         max_shadow_fraction: float = 1.0 / 3.0,
         rim_gap: float = 1.0,
         background_memory: int = 8,
+        soft_edge: float | None = 0.5,
     ) -> None:
         if edge_contrast not in ("interior", "adjacent"):
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
@@ -333,6 +379,9 @@ class Segmenter:
                 or background_memory < 0:
             raise ValueError(f"background_memory: expected an int >= 0, got {background_memory!r}")
         self.background_memory = int(background_memory)
+        if soft_edge is not None and not soft_edge > 0.0:
+            raise ValueError(f"soft_edge: expected None or > 0, got {soft_edge!r}")
+        self.soft_edge = None if soft_edge is None else float(soft_edge)
         self.min_noise_threshold = float(min_noise_threshold)
         self.keep_ratio = float(keep_ratio)
         self.min_area = float(min_area)
@@ -597,8 +646,10 @@ class Segmenter:
             self._mem = np.zeros_like(img)  # 0 where no background was seen
             self._known = np.zeros(img.shape[:2], np.float32)
         # (result.dilated is the mask dilated once: a second dilation keeps ~4 px away)
-        seen = (cv2.dilate(result.dilated, self._kernel5) == 0) & ~result.shadow \
-            & (result.z < np.float32(result.t_mid))
+        seen = (result.z < np.float32(result.t_mid))
+        if result.soft is not None:
+            seen |= result.soft  # a blotch dropped from the mask, all of it
+        seen &= (cv2.dilate(result.dilated, self._kernel5) == 0) & ~result.shadow
         wts = _inverse_variance(self._noise)
         diff = cv2.subtract(img, self._mem)
         far = cv2.transform(cv2.multiply(diff, diff), wts) > np.float32(16.0)  # 4 noise units
@@ -696,6 +747,12 @@ class Segmenter:
         if deep is not None:
             mask[deep] = 0  # the rim growths test shadow only down to shadow_ratio
         mask, big = _keep_components(mask, self.keep_ratio, self.rim_gap, bridge=True)
+        soft = None
+        if self.soft_edge is not None:
+            kept = _drop_soft(mask, z, t_low, self.soft_edge)
+            if kept is not mask:
+                soft = (mask != 0) & (kept == 0)
+                mask = kept
         if self.fill_holes:
             mask = _fill_holes(mask)
         frac = float(cv2.countNonZero(mask)) / n_pix
@@ -711,7 +768,7 @@ class Segmenter:
             noise=noise.copy(),
             threshold=float(t_low),
         )
-        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow, z_poly, t_poly)
+        return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow, z_poly, t_poly, soft)
 
     def _coarse(self, z: np.ndarray, shadow: np.ndarray, what: str) -> tuple[np.ndarray, float, float]:
         """The object's coarse region (uint8, holes filled), the contrast threshold and
