@@ -291,8 +291,9 @@ class Segmenter:
         background_memory: with ``local_background``, remember the background seen in
             earlier frames (default 8; 0: off; for a fixed camera): each pixel classified
             background (more than about 4 px from the object, not shadow, less different
-            than the contrast threshold) updates a running average of its colour (weight
-            1/``background_memory`` for the new frame), and where the object now comes
+            than the contrast threshold or in a blotch dropped by ``soft_edge``) updates a
+            running average of its colour (weight 1/``background_memory`` for the new
+            frame), and where the object now comes
             near or over a pixel seen before, that memory (smoothed over 1 px, scaled by
             the frame's overall gain) replaces the local smoothing's guess where the two
             differ by more than 2 noise units (blended from 1; the faint-edge growth follows
@@ -312,7 +313,7 @@ class Segmenter:
             outline, the image border left out; it is soft when that width is more than
             ``soft_edge`` times the largest component's half-thickness. An object's edge
             rises within its blur (about 0.1 of its half-thickness on the project's
-            sequences), a blotch's over its own size (0.56-1.2 of the object's); dropped,
+            sequences), a blotch's over its own size (0.56-2 of the object's); dropped,
             it is remembered as background (``background_memory``), and the object moving
             onto it later is not grown into it.
     """
