@@ -491,3 +491,22 @@ def test_a_light_blotch_with_a_soft_outline_is_not_object(shapes, seed):
 def test_soft_edge_validation():
     with pytest.raises(ValueError, match="soft_edge"):
         Segmenter(soft_edge=0.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_deep_shadow_next_to_a_light_object_on_a_dark_grey_background(scene, shapes, seed):
+    """A shadow taking half of a dark grey background's light, next to a light lilac
+    object: dark colours converge towards black, and the shadow lies only 1-2 noise units
+    nearer the background's darkening than the object's own shading line."""
+    img, truth, _ = scene(_articulated(shapes), noise=4 / 255, shadow=0.5, seed=seed,
+                          obj=(0.72, 0.6, 0.78), bg0=(0.3, 0.28, 0.25), bg1=(0.26, 0.25, 0.23))
+    strict = segment_foreground(img, deep_shadow_margin=3.0)
+    mask = segment_foreground(img)
+    assert (strict & ~truth).sum() > 0.08 * truth.sum()  # most of the shadow taken for object
+    assert (mask & ~truth).sum() < 0.05 * truth.sum()
+    assert (truth & ~mask).sum() < 0.01 * truth.sum()
+
+
+def test_deep_shadow_margin_validation():
+    with pytest.raises(ValueError, match="deep_shadow_margin"):
+        Segmenter(deep_shadow_margin=-1.0)

@@ -264,9 +264,13 @@ class Segmenter:
         deep_shadow_ratio: a darker cast shadow, down to this brightness ratio (default 0.4,
             i.e. up to 60 % darkening; None: off), is taken out of the object where it keeps
             the background's chromaticity and is nearer the background's darkening than the
-            object's own shading (its local colour scaled) by 3 noise units, unless that
-            would take out more than ``max_shadow_fraction`` (default 1/3) of the object's
-            coarse region (rather a dark object of the background's colour). A pixel of a dark
+            object's own shading (its local colour scaled) by ``deep_shadow_margin`` noise
+            units (default 1.5; dark colours converge towards black, and a shadow taking
+            half a grey background's light lay 1-2 noise units nearer the background's
+            darkening than a light object's shading line: a margin of 3 left most of it
+            in the object), unless that would take out more than ``max_shadow_fraction``
+            (default 1/3) of the object's coarse region (rather a dark object of the
+            background's colour). A pixel of a dark
             object's blurred edge, a mix of object and background, also looks like the
             background darkened: one between the rest of the object and the background that
             is more than half object as such a mix stays (a shadow next to the object has
@@ -336,6 +340,7 @@ class Segmenter:
         local_background: bool = True,
         deep_shadow_ratio: float | None = 0.4,
         max_shadow_fraction: float = 1.0 / 3.0,
+        deep_shadow_margin: float = 1.5,
         rim_gap: float = 1.0,
         background_memory: int = 8,
         soft_edge: float | None = 0.5,
@@ -373,6 +378,9 @@ class Segmenter:
             raise ValueError(f"max_shadow_fraction: expected a fraction in (0, 1), got {max_shadow_fraction}")
         self.deep_shadow_ratio = deep_shadow_ratio
         self.max_shadow_fraction = float(max_shadow_fraction)
+        if not deep_shadow_margin >= 0.0:
+            raise ValueError(f"deep_shadow_margin: expected >= 0 (noise units), got {deep_shadow_margin!r}")
+        self.deep_shadow_margin = float(deep_shadow_margin)
         if not rim_gap >= 0.0:
             raise ValueError(f"rim_gap: expected >= 0, got {rim_gap}")
         self.rim_gap = float(rim_gap)
@@ -528,8 +536,8 @@ class Segmenter:
         sc = np.clip((fv * c).sum(-1) / np.maximum((c * c).sum(-1), 1e-12), 0.0, 1.5)
         d_object = np.linalg.norm(fv - sc[:, None] * c, axis=-1)
         # shadow: nearer the background's darkening than the object's own shading (a shaded
-        # side keeps the object's colour) by 3 noise units
-        ok = (d_shadow + 3.0 < d_object) & (den[ys, xs] > 1e-3)
+        # side keeps the object's colour) by the margin, in noise units
+        ok = (d_shadow + np.float32(self.deep_shadow_margin) < d_object) & (den[ys, xs] > 1e-3)
         # but a pixel of a dark object's blurred edge, a mix of object and background, also
         # looks like the background darkened: one between the rest of the object and the
         # background (a shadow next to the object has more shadow beyond it) that is more
