@@ -153,7 +153,8 @@ def _drop_soft(mask: np.ndarray, z: np.ndarray, t: float, factor: float) -> np.n
     rises more slowly than an object's edge: their edge width ``t / g`` (``g``: the median,
     along their outline, of the gradient of ``z`` smoothed over 1 px, in noise units per
     px; the image border is not outline) is more than ``factor`` times the largest
-    component's half-thickness."""
+    component's half-thickness. Returns ``mask`` itself when nothing is dropped, else a
+    copy (the caller tells the dropped pixels by that)."""
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 2:
         return mask

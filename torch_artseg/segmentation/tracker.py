@@ -583,7 +583,7 @@ class ArticulatedTracker:
                 if i is None:
                     continue
                 i_other = index.get(other)
-                w_n = w[i_other] if i_other is not None else self.part(other).params.half_width()[0]
+                w_n = w[i_other] if i_other is not None else self.part(other).params.half_width()[0].detach()
                 end = 0 if j.side_of(pid) < 0 else 1
                 margin[i, end] = torch.maximum(margin[i, end], 2.0 * w[i] + k * w_n)
         return margin
