@@ -246,3 +246,21 @@ def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, mo
         assert rc == 0, capsys.readouterr().err
     assert seen[0] is None  # the default segmenter (with its memory)
     assert seen[1].background_memory == 0
+
+
+def test_nearest_labels_turns_the_overlap_order_off(seq, tmp_path, capsys, monkeypatch):
+    import torch_artseg.pipeline as pipeline
+
+    seen = []
+    real = pipeline.run_sequence
+
+    def spy(*args, overlap=True, **kwargs):
+        seen.append(overlap)
+        return real(*args, overlap=overlap, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_sequence", spy)
+    write_synthetic_frames(seq.frames[:3], tmp_path / "in")
+    for flag in ([], ["--nearest-labels"]):
+        rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / f"out{len(flag)}"), "-q", *FAST, *flag])
+        assert rc == 0, capsys.readouterr().err
+    assert seen == [True, False]

@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the camera moves: do not remember the background seen behind the object "
                           "in earlier frames (by default a fixed camera is assumed, and a background "
                           "blotch the object moves onto is known from before)")
+    fit.add_argument("--nearest-labels", action="store_true",
+                     help="label the pixels where two joined parts overlap by the nearest part's "
+                          "surface always (by default the shading shows, per joint, whether one part "
+                          "is drawn over the other, and its whole round end is then labelled its own)")
     demo = sub.add_parser(
         "demo", parents=[common, tuning], help="run on a built-in synthetic sequence",
         description="Render a synthetic articulated sequence into DIR/frames, fit it into DIR, "
@@ -185,7 +189,8 @@ def _run(frames, out: Path, args, masks=None):
                disable=args.quiet, leave=False, dynamic_ncols=True)
     try:
         return run_sequence(frames, out, masks=masks, options=_options(args), spacing=args.spacing,
-                            progress=lambda i, n: bar.update(1), segmenter=_segmenter(args))
+                            progress=lambda i, n: bar.update(1), segmenter=_segmenter(args),
+                            overlap=not getattr(args, "nearest_labels", False))
     finally:
         bar.close()
 

@@ -12,8 +12,10 @@ frame,
 3. feeds it to :class:`~torch_artseg.segmentation.tracker.ArticulatedTracker`
    (fit, monitor, split, joints);
 4. labels the silhouette's pixels with the nearest part (:func:`~torch_artseg.segmentation.labels.label_pixels`;
-   where an occluder is cut out, only pixels near a part's capsule), writes
-   ``labels/NNNN.png`` and ``overlay/NNNN.png``, appends the frame's rows to
+   where an occluder is cut out, only pixels near a part's capsule); where the shading
+   shows that one of two joined parts is drawn over the other, the whole overlap of their
+   capsules goes to the front one (:class:`~torch_artseg.segmentation.overlap.OverlapOrder`);
+   writes ``labels/NNNN.png`` and ``overlay/NNNN.png``, appends the frame's rows to
    ``parts.csv`` and ``joints.csv`` and rewrites ``summary.json`` (all atomically, via
    :class:`torch_artseg.io.ResultsWriter`).
 
@@ -58,6 +60,7 @@ from .io.silhouette import components_touching
 from .io.results import SUMMARY_VERSION
 from .models.part import PartModel, contour_u_even, part_points
 from .segmentation.labels import capsules, label_pixels
+from .segmentation.overlap import OverlapOrder
 from .segmentation.tracker import ArticulatedTracker, FrameState, TrackerOptions
 
 __all__ = [
@@ -337,6 +340,7 @@ def run_sequence(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
     reader: str = "auto",
+    overlap: OverlapOrder | bool = True,
 ) -> RunSummary:
     """Run active part decomposition on a sequence and write the results folder.
 
@@ -377,6 +381,12 @@ def run_sequence(
             child (a copy): the ``segmenter`` object given here is not updated, and a
             custom one should not run torch there (a forked child's torch thread pool can
             hang): use ``"thread"`` for such a one.
+        overlap: how the pixels where two joined parts' capsules overlap are labelled:
+            True (default) learns from the frames which part is drawn in front at each
+            joint (:class:`~torch_artseg.segmentation.overlap.OverlapOrder` with default
+            options) and keeps the nearest part's label until the shading shows it; False
+            always labels the nearest part; an ``OverlapOrder`` is used (and updated) as
+            given.
 
     Returns:
         :class:`RunSummary`; ``summary`` is what ``DIR/summary.json`` holds: the keys of
@@ -416,6 +426,12 @@ def run_sequence(
                          "have children (not a daemonic one); use 'thread' or 'auto'")
     if not isinstance(outline_points, int) or outline_points < 8:
         raise ValueError(f"outline_points: expected an int >= 8, got {outline_points!r}")
+    if isinstance(overlap, OverlapOrder):
+        order = overlap
+    elif isinstance(overlap, bool):
+        order = OverlapOrder() if overlap else None
+    else:
+        raise TypeError(f"overlap: expected a bool or an OverlapOrder, got {type(overlap).__name__}")
     n_frames = len(source)
     if n_frames < 1:
         raise InputError("the input holds no frames")
@@ -535,6 +551,11 @@ def run_sequence(
                         rest &= components_touching(visible, near > 0)
                     if rest.any():
                         labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
+                if order is not None and state.joints:
+                    pairs = [(j.a, j.b, x.detach().cpu().numpy().reshape(-1)[:2]) for j, x in state.joints]
+                    if not merged:  # an occluder's colours would be taken for a profile's
+                        order.update(frame, labels, caps, pairs)
+                    labels = order.apply(labels, visible, caps, pairs)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:

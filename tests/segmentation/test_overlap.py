@@ -1,0 +1,147 @@
+import math
+
+import numpy as np
+import pytest
+
+from torch_artseg.segmentation.labels import AxisSegment, label_pixels
+from torch_artseg.segmentation.overlap import (
+    OverlapEvidence,
+    OverlapOrder,
+    overlap_evidence,
+    relabel_front,
+)
+
+H, W = 120, 160
+JOINT = np.array([80.0, 60.0])
+
+
+def _link_fields(a, b, r):
+    """Signed distance to the capsule ``a b`` (radius ``r``) and the lateral offset from
+    its line over ``r`` at every pixel centre (brute force, independent of the module)."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    ab = b - a
+    L2 = ab @ ab
+    t = np.clip(((xx - a[0]) * ab[0] + (yy - a[1]) * ab[1]) / L2, 0, 1)
+    d = np.hypot(xx - a[0] - t * ab[0], yy - a[1] - t * ab[1]) - r
+    lat = ((yy - a[1]) * ab[0] - (xx - a[0]) * ab[1]) / math.sqrt(L2) / r
+    return d, lat
+
+
+def _scene(draw="b", angle=60.0, r=(10.0, 10.0), flat=False, seed=0, noise=0.01):
+    """Two joined links, ``a`` coming from the left into JOINT, ``b`` leaving it bent by
+    ``angle`` degrees. ``draw``: "b" (b painted over a), "a" (a over b) or "nearest"
+    (each pixel shaded and labelled by the link of nearest surface). Returns
+    ``(image (H, W, 3) float, truth labels, segments)``."""
+    rng = np.random.default_rng(seed)
+    a0 = JOINT - np.array([55.0, 0.0])
+    th = math.radians(angle)
+    b1 = JOINT + 55.0 * np.array([math.cos(th), math.sin(th)])
+    da, sa = _link_fields(a0, JOINT, r[0])
+    db, sb = _link_fields(JOINT, b1, r[1])
+    if draw == "nearest":
+        lab = np.where((da < 0) | (db < 0), np.where(da <= db, 1, 2), 0)
+    elif draw == "b":
+        lab = np.where(db < 0, 2, np.where(da < 0, 1, 0))
+    else:
+        lab = np.where(da < 0, 1, np.where(db < 0, 2, 0))
+    s = np.clip(np.where(lab == 1, sa, sb), -1, 1)
+    shade = np.full((H, W), 0.45) if flat else 0.15 + 0.6 * (s + 1) / 2
+    img = np.full((H, W, 3), 0.9)
+    img[lab > 0] = shade[lab > 0, None] * np.array([1.0, 0.8, 0.6])
+    img = img + rng.normal(0, noise, img.shape)
+    segs = [AxisSegment(1, a0, JOINT.copy(), r[0]), AxisSegment(2, JOINT.copy(), b1, r[1])]
+    return img, lab.astype(np.uint8), segs
+
+
+def _learn(draw, **kw):
+    order = OverlapOrder()
+    for seed in range(10):
+        img, truth, segs = _scene(draw, seed=seed, **kw)
+        near = label_pixels(truth > 0, segs, margin=math.inf)
+        order.update(img, near, segs, [(1, 2, JOINT)])
+    return order, img, truth, near, segs
+
+
+@pytest.mark.parametrize("draw,front", [("b", 2), ("a", 1)])
+@pytest.mark.parametrize("r", [(10.0, 10.0), (12.0, 8.0)])
+def test_painter_order_is_found_and_labels_follow_it(draw, front, r):
+    order, img, truth, near, segs = _learn(draw, r=r)
+    assert order.front(1, 2) == front
+    assert order.front(2, 1) == front
+    fixed = order.apply(near, truth > 0, segs, [(1, 2, JOINT)])
+    obj = truth > 0
+    acc_near = (near[obj] == truth[obj]).mean()
+    acc_fixed = (fixed[obj] == truth[obj]).mean()
+    assert acc_near < 0.98  # the nearest rule gives about half the front link's round end away
+    assert acc_fixed > 0.995
+    assert (fixed[~obj] == 0).all()
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(r=(12.0, 8.0)), dict(angle=30.0)])
+def test_nearest_shading_keeps_the_nearest_rule(kw):
+    order, img, truth, near, segs = _learn("nearest", **kw)
+    assert order.front(1, 2) is None
+    ev = order.evidence(1, 2)
+    assert ev.a_gain < 0 and ev.b_gain < 0  # each disputed pixel is its nearest part's shading
+    assert order.apply(near, truth > 0, segs, [(1, 2, JOINT)]) is near
+
+
+def test_flat_shading_decides_nothing():
+    order, *_ = _learn("b", flat=True)
+    assert order.front(1, 2) is None
+
+
+def test_too_few_pixels_decide_nothing():
+    order = OverlapOrder(min_pixels=1000.0)
+    img, truth, segs = _scene("b")
+    order.update(img, label_pixels(truth > 0, segs, margin=math.inf), segs, [(1, 2, JOINT)])
+    assert order.front(1, 2) is None
+    assert order.evidence(1, 2).b_pixels > 0
+
+
+def test_evidence_is_symmetric_in_the_parts_and_accepts_uint8():
+    img, truth, segs = _scene("b")
+    near = label_pixels(truth > 0, segs, margin=math.inf)
+    ab = overlap_evidence(img, near, segs[0], segs[1], [JOINT])
+    ba = overlap_evidence(img, near, segs[1], segs[0], [JOINT])
+    np.testing.assert_allclose(ab[:3], ba[3:])
+    np.testing.assert_allclose(ab[3:], ba[:3])
+    u8 = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
+    e8 = overlap_evidence(u8, near, segs[0], segs[1], [JOINT])
+    assert e8.b_gain / e8.b_total == pytest.approx(ab.b_gain / ab.b_total, abs=0.02)
+    grey = overlap_evidence(img.mean(-1), near, segs[0], segs[1], [JOINT])
+    assert grey.b_gain > 0 and grey.a_gain < 0
+
+
+def test_evidence_is_empty_when_a_part_is_off_the_image_or_unlabelled():
+    img, truth, segs = _scene("b")
+    near = label_pixels(truth > 0, segs, margin=math.inf)
+    assert overlap_evidence(img, np.zeros_like(near), segs[0], segs[1], [JOINT]) == OverlapEvidence(0, 0, 0, 0, 0, 0)
+    far = [AxisSegment(1, np.array([-500.0, -500.0]), np.array([-400.0, -500.0]), 5.0),
+           AxisSegment(2, np.array([-400.0, -500.0]), np.array([-300.0, -500.0]), 5.0)]
+    assert overlap_evidence(img, near, far[0], far[1], [np.array([-400.0, -500.0])]).a_pixels == 0
+
+
+def test_relabel_front_only_takes_the_back_parts_mask_pixels_near_the_joint():
+    img, truth, segs = _scene("b")
+    near = label_pixels(truth > 0, segs, margin=math.inf)
+    mask = truth > 0
+    mask[:, :70] = False  # pixels outside the mask are never labelled
+    out = relabel_front(near, mask, segs[1], segs[0], JOINT)
+    changed = out != near
+    assert changed.any() and (near[changed] == 1).all() and (out[changed] == 2).all()
+    assert not changed[:, :70].any()
+    assert (np.hypot(*(np.argwhere(changed)[:, ::-1] - JOINT).T) <= 10.0 + 1.0).all()
+    assert out is not near
+
+
+def test_input_and_option_errors():
+    img, truth, segs = _scene("b")
+    with pytest.raises(ValueError, match="one size"):
+        overlap_evidence(img[:10], truth, segs[0], segs[1], [JOINT])
+    with pytest.raises(ValueError, match="joints"):
+        overlap_evidence(img, truth, segs[0], segs[1], [])
+    for bad in (dict(min_ratio=1.0), dict(min_ratio=float("nan")), dict(min_pixels=-1.0), dict(bins=1),
+                dict(bins=2.5)):
+        with pytest.raises(ValueError):
+            OverlapOrder(**bad)
