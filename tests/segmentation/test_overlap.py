@@ -16,29 +16,33 @@ JOINT = np.array([80.0, 60.0])
 
 
 def _link_fields(a, b, r):
-    """Signed distance to the capsule ``a b`` (radius ``r``) and the lateral offset from
-    its line over ``r`` at every pixel centre (brute force, independent of the module)."""
+    """Signed distance to the capsule ``a b`` (radius ``r``), the lateral offset from
+    its line over ``r`` and the unit surface normal (x, y, z) of the capsule seen from
+    +z at every pixel centre (brute force, independent of the module)."""
     yy, xx = np.mgrid[0:H, 0:W].astype(float)
     ab = b - a
     L2 = ab @ ab
     t = np.clip(((xx - a[0]) * ab[0] + (yy - a[1]) * ab[1]) / L2, 0, 1)
-    d = np.hypot(xx - a[0] - t * ab[0], yy - a[1] - t * ab[1]) - r
+    ox, oy = xx - a[0] - t * ab[0], yy - a[1] - t * ab[1]
+    d = np.hypot(ox, oy) - r
     lat = ((yy - a[1]) * ab[0] - (xx - a[0]) * ab[1]) / math.sqrt(L2) / r
-    return d, lat
+    nz = np.sqrt(np.clip(1 - (ox * ox + oy * oy) / (r * r), 0, 1))
+    return d, lat, np.stack([ox / r, oy / r, nz], -1)
 
 
 def _scene(draw="b", angle=60.0, r=(10.0, 10.0), flat=False, seed=0, noise=0.01):
     """Two joined links, ``a`` coming from the left into JOINT, ``b`` leaving it bent by
-    ``angle`` degrees. ``draw``: "b" (b painted over a), "a" (a over b) or "nearest"
-    (each pixel shaded and labelled by the link of nearest surface). Returns
+    ``angle`` degrees. ``draw``: "b" (b painted over a), "a" (a over b), "nearest"
+    (each pixel shaded and labelled by the link of nearest surface) or "sphere" (the
+    same, Lambert-shaded by the capsule's 3D normal: round ends as spheres). Returns
     ``(image (H, W, 3) float, truth labels, segments)``."""
     rng = np.random.default_rng(seed)
     a0 = JOINT - np.array([55.0, 0.0])
     th = math.radians(angle)
     b1 = JOINT + 55.0 * np.array([math.cos(th), math.sin(th)])
-    da, sa = _link_fields(a0, JOINT, r[0])
-    db, sb = _link_fields(JOINT, b1, r[1])
-    if draw == "nearest":
+    da, sa, na = _link_fields(a0, JOINT, r[0])
+    db, sb, nb = _link_fields(JOINT, b1, r[1])
+    if draw in ("nearest", "sphere"):
         lab = np.where((da < 0) | (db < 0), np.where(da <= db, 1, 2), 0)
     elif draw == "b":
         lab = np.where(db < 0, 2, np.where(da < 0, 1, 0))
@@ -46,6 +50,9 @@ def _scene(draw="b", angle=60.0, r=(10.0, 10.0), flat=False, seed=0, noise=0.01)
         lab = np.where(da < 0, 1, np.where(db < 0, 2, 0))
     s = np.clip(np.where(lab == 1, sa, sb), -1, 1)
     shade = np.full((H, W), 0.45) if flat else 0.15 + 0.6 * (s + 1) / 2
+    if draw == "sphere":
+        light = np.array([0.6, -0.3, 0.74]) / np.linalg.norm([0.6, -0.3, 0.74])
+        shade = 0.1 + 0.8 * np.clip(np.where((lab == 1)[..., None], na, nb) @ light, 0, 1)
     img = np.full((H, W, 3), 0.9)
     img[lab > 0] = shade[lab > 0, None] * np.array([1.0, 0.8, 0.6])
     img = img + rng.normal(0, noise, img.shape)
@@ -77,9 +84,11 @@ def test_painter_order_is_found_and_labels_follow_it(draw, front, r):
     assert (fixed[~obj] == 0).all()
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(r=(12.0, 8.0)), dict(angle=30.0)])
-def test_nearest_shading_keeps_the_nearest_rule(kw):
-    order, img, truth, near, segs = _learn("nearest", **kw)
+@pytest.mark.parametrize("draw,kw", [("nearest", dict()), ("nearest", dict(r=(12.0, 8.0))),
+                                     ("nearest", dict(angle=30.0)), ("sphere", dict()),
+                                     ("sphere", dict(r=(12.0, 8.0))), ("sphere", dict(angle=100.0))])
+def test_nearest_shading_keeps_the_nearest_rule(draw, kw):
+    order, img, truth, near, segs = _learn(draw, **kw)
     assert order.front(1, 2) is None
     ev = order.evidence(1, 2)
     assert ev.a_gain < 0 and ev.b_gain < 0  # each disputed pixel is its nearest part's shading
@@ -145,3 +154,17 @@ def test_input_and_option_errors():
                 dict(bins=2.5)):
         with pytest.raises(ValueError):
             OverlapOrder(**bad)
+
+
+@pytest.mark.parametrize("off", [(2.0, 0.0), (0.0, 2.0), (-2.0, 0.0), (0.0, -2.0)])
+@pytest.mark.parametrize("draw,front", [("b", 2), ("a", 1), ("nearest", None), ("sphere", None)])
+def test_decisions_hold_with_capsules_fitted_2px_off(draw, front, off):
+    """Fitted capsules: the joint 2 px off and both half-widths 1.5 px too wide."""
+    order = OverlapOrder()
+    j = JOINT + np.array(off)
+    for seed in range(10):
+        img, truth, segs = _scene(draw, seed=seed)
+        fit = [AxisSegment(1, segs[0].start, j, segs[0].half_width + 1.5),
+               AxisSegment(2, j, segs[1].end, segs[1].half_width + 1.5)]
+        order.update(img, label_pixels(truth > 0, fit, margin=math.inf), fit, [(1, 2, j)])
+    assert order.front(1, 2) == front

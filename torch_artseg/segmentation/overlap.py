@@ -11,9 +11,10 @@ belongs to the front part.
 The image tells the two apart: a part's shading is a function of the lateral position
 across its axis (a cylinder under a distant light). Each part's profile (mean colour in
 bins of the lateral coordinate ``s = offset / half-width`` in [-1, 1]) is learnt from
-its own pixels away from the joints; in the overlap, the pixels that the nearest rule
-gives to ``a`` but that lie inside ``b``'s capsule are explained either by ``a``'s
-profile (nearest rule) or by ``b``'s (``b`` in front), and the same the other way round.
+its own pixels beside its centreline (not in its round ends) away from the joints; in
+the overlap, the pixels that the nearest rule gives to ``a`` but that lie inside ``b``'s
+capsule are explained either by ``a``'s profile (nearest rule) or by ``b``'s (``b`` in
+front), and the same the other way round.
 :func:`overlap_evidence` measures one frame; :class:`OverlapOrder` adds the evidence up
 over the frames and decides per joint: ``b`` in front when ``b``'s profile explains its
 disputed pixels clearly better and ``a``'s does not explain its own, else the nearest
@@ -68,26 +69,37 @@ def _window(segs: Sequence[AxisSegment], shape: tuple[int, int], pad: float) -> 
     return int(x0), int(y0), int(x1), int(y1)
 
 
-def _axis_coords(seg: AxisSegment, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance ``sd`` to ``seg``'s capsule and lateral coordinate ``s`` (the offset
-    from the nearest centreline piece's line over the half-width there, unclipped) of the
-    points ``(px, py)`` (broadcasting arrays)."""
+def _axis_coords(seg: AxisSegment, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed distance ``sd`` to ``seg``'s capsule, lateral coordinate ``s`` (the offset
+    from the nearest centreline piece's line over the half-width there, unclipped) and
+    ``body`` (the nearest centreline point is not one of its two ends: the point lies
+    beside the centreline, not in a round end) of the points ``(px, py)`` (broadcasting
+    arrays)."""
     v, r = seg.vertices(), seg.vertex_widths()
     sd = np.full(np.broadcast(px, py).shape, np.inf)
     s = np.zeros_like(sd)
+    body = np.zeros(sd.shape, bool)
+    last = len(v) - 2
     for k in range(len(v) - 1):
         a, b = v[k], v[k + 1]
         abx, aby = float(b[0] - a[0]), float(b[1] - a[1])
         ln = max(float(np.hypot(abx, aby)), 1e-12)
         qx, qy = px - float(a[0]), py - float(a[1])
-        t = np.clip((qx * abx + qy * aby) / (ln * ln), 0.0, 1.0)
+        u = (qx * abx + qy * aby) / (ln * ln)
+        t = np.clip(u, 0.0, 1.0)
         wk = np.maximum(r[k] + t * (r[k + 1] - r[k]), 1e-6)
         d = np.hypot(qx - t * abx, qy - t * aby) - wk
         lat = (qy * abx - qx * aby) / ln / wk  # left of the direction a -> b is positive
         nearer = d < sd
         sd = np.where(nearer, d, sd)
         s = np.where(nearer, lat, s)
-    return sd, s
+        inner = np.ones(sd.shape, bool)
+        if k == 0:
+            inner &= u > 0.0
+        if k == last:
+            inner &= u < 1.0
+        body = np.where(nearer, inner, body)
+    return sd, s, body
 
 
 def _profile(img: np.ndarray, s: np.ndarray, bins: int) -> np.ndarray | None:
@@ -115,7 +127,8 @@ def _residual(img: np.ndarray, s: np.ndarray, prof: np.ndarray) -> np.ndarray:
 
 def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, seg_b: AxisSegment,
                      joints: Sequence[np.ndarray], *, segments: Sequence[AxisSegment] = (), bins: int = 12,
-                     core: float = 0.3, inset: float = 1.0, stride: int = 2) -> OverlapEvidence:
+                     core: float = 0.3, inset: float = 1.0, stride: int = 2,
+                     body_only: bool = True) -> OverlapEvidence:
     """One frame's evidence on which of the joined parts ``seg_a``, ``seg_b`` is in front
     where their capsules overlap (see the module's docstring).
 
@@ -136,6 +149,11 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
             (default 0.3).
         inset: a profile pixel lies this many px inside its capsule (default 1.0).
         stride: the profiles are learnt on every ``stride``-th pixel in x and y (default 2).
+        body_only: a disputed pixel lies beside the centreline of the part the nearest
+            rule gives it to, not in that part's round end (default True): a renderer
+            that shades each pixel by its nearest link shades a round end as a sphere,
+            which no lateral profile explains. Profiles are learnt beside the
+            centrelines only, always.
     """
     img = np.asarray(image)
     lab = np.asarray(labels)
@@ -160,9 +178,9 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
     lab_c = lab[y0:y1 + 1:stride, x0:x1 + 1:stride]
     profs = []
     for seg in (seg_a, seg_b):
-        sd, s = coarse[int(seg.part)]
-        sel = (lab_c == seg.part) & (sd < -inset)
-        for pid, (sd_o, _) in coarse.items():
+        sd, s, body = coarse[int(seg.part)]
+        sel = (lab_c == seg.part) & (sd < -inset) & body
+        for pid, (sd_o, _, _) in coarse.items():
             if pid != seg.part:
                 sel &= sd_o > inset
         reach_own = float(seg.vertex_widths().max()) + 1.0
@@ -182,15 +200,18 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
     if jx1 < jx0 or jy1 < jy0:
         return _NONE
     gy, gx = np.mgrid[jy0:jy1 + 1, jx0:jx1 + 1].astype(np.float64)
-    sd_a, s_a = _axis_coords(seg_a, gx, gy)
-    sd_b, s_b = _axis_coords(seg_b, gx, gy)
+    sd_a, s_a, body_a = _axis_coords(seg_a, gx, gy)
+    sd_b, s_b, body_b = _axis_coords(seg_b, gx, gy)
     lw = lab[jy0:jy1 + 1, jx0:jx1 + 1]
     iw = img[jy0:jy1 + 1, jx0:jx1 + 1].astype(np.float64) * scale
     out = []
-    for mine, other, sd_mine, prof_mine, prof_other, s_mine, s_other in (
-            (seg_a, seg_b, sd_a, profs[0], profs[1], s_a, s_b), (seg_b, seg_a, sd_b, profs[1], profs[0], s_b, s_a)):
+    for mine, other, sd_mine, prof_mine, prof_other, s_mine, s_other, body_other in (
+            (seg_a, seg_b, sd_a, profs[0], profs[1], s_a, s_b, body_b),
+            (seg_b, seg_a, sd_b, profs[1], profs[0], s_b, s_a, body_a)):
         depth = max(0.5, core * float(mine.vertex_widths().max()))
         d = (lw == other.part) & (sd_mine < -depth)
+        if body_only:
+            d &= body_other
         if not d.any():
             out += [0.0, 0.0, 0]
             continue
@@ -214,7 +235,7 @@ def relabel_front(labels: np.ndarray, mask: np.ndarray, front: AxisSegment, back
     if x1 < x0 or y1 < y0:
         return out
     gy, gx = np.mgrid[y0:y1 + 1, x0:x1 + 1].astype(np.float64)
-    sd, _ = _axis_coords(front, gx, gy)
+    sd, _, _ = _axis_coords(front, gx, gy)
     win = out[y0:y1 + 1, x0:x1 + 1]
     take = (win == back.part) & (sd <= 0.0) & np.asarray(mask, bool)[y0:y1 + 1, x0:x1 + 1]
     win[take] = front.part
@@ -228,7 +249,7 @@ class OverlapOrder:
 
     Args:
         min_ratio: a part is taken to be in front when the summed gain over the summed
-            total of its disputed pixels exceeds this (default 0.2) and the other part's
+            total of its disputed pixels exceeds this (default 0.1) and the other part's
             ratio is below 0 (its own disputed pixels are not its shading).
         min_pixels: and at least this many of its disputed pixels were seen, in units of
             the narrower part's half-width squared (default 2.0, i.e. about two thirds of
@@ -236,7 +257,7 @@ class OverlapOrder:
         bins: lateral bins of a shading profile (default 12).
     """
 
-    min_ratio: float = 0.2
+    min_ratio: float = 0.1
     min_pixels: float = 2.0
     bins: int = 12
     _sums: dict = field(default_factory=dict, repr=False)
