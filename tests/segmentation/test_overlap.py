@@ -100,6 +100,22 @@ def test_flat_shading_decides_nothing():
     assert order.front(1, 2) is None
 
 
+def test_an_occasional_gain_decides_nothing():
+    """A front is decided only when most frames agree: seven painter frames among three
+    nearest-shaded ones give a clear summed gain but too few agreeing frames."""
+    order = OverlapOrder()
+    strict = OverlapOrder(min_agreement=0.0)
+    for seed in range(10):
+        img, truth, segs = _scene("b" if seed < 7 else "nearest", seed=seed)
+        near = label_pixels(truth > 0, segs, margin=math.inf)
+        order.update(img, near, segs, [(1, 2, JOINT)])
+        strict.update(img, near, segs, [(1, 2, JOINT)])
+    ev = order.evidence(1, 2)
+    assert ev.b_gain / ev.b_total > 0.2 and ev.a_gain < 0
+    assert strict.front(1, 2) == 2
+    assert order.front(1, 2) is None
+
+
 def test_too_few_pixels_decide_nothing():
     order = OverlapOrder(min_pixels=1000.0)
     img, truth, segs = _scene("b")
@@ -151,7 +167,7 @@ def test_input_and_option_errors():
     with pytest.raises(ValueError, match="joints"):
         overlap_evidence(img, truth, segs[0], segs[1], [])
     for bad in (dict(min_ratio=1.0), dict(min_ratio=float("nan")), dict(min_pixels=-1.0), dict(bins=1),
-                dict(bins=2.5)):
+                dict(bins=2.5), dict(min_agreement=1.5), dict(min_agreement=float("inf"))):
         with pytest.raises(ValueError):
             OverlapOrder(**bad)
 

@@ -242,30 +242,38 @@ def relabel_front(labels: np.ndarray, mask: np.ndarray, front: AxisSegment, back
     return out
 
 
-@dataclass
+@dataclass(kw_only=True)
 class OverlapOrder:
     """The evidence of :func:`overlap_evidence` added up over frames per joint (pair of
     part ids), and the decision it supports.
 
     Args:
         min_ratio: a part is taken to be in front when the summed gain over the summed
-            total of its disputed pixels exceeds this (default 0.1) and the other part's
-            ratio is below 0 (its own disputed pixels are not its shading).
+            total of its disputed pixels exceeds this (default 0.2), the other part's
+            ratio is below 0 (its own disputed pixels are not its shading) and
+            ``min_agreement`` of the frames with such pixels showed a gain.
         min_pixels: and at least this many of its disputed pixels were seen, in units of
             the narrower part's half-width squared (default 2.0, i.e. about two thirds of
             a round end's area, summed over the frames).
+        min_agreement: the fraction of those frames whose own gain is positive (default
+            0.8): a front part's shading explains its disputed pixels frame after frame,
+            an accident of the fit now and then.
         bins: lateral bins of a shading profile (default 12).
     """
 
-    min_ratio: float = 0.1
+    min_ratio: float = 0.2
     min_pixels: float = 2.0
+    min_agreement: float = 0.8
     bins: int = 12
     _sums: dict = field(default_factory=dict, repr=False)
     _areas: dict = field(default_factory=dict, repr=False)
+    _votes: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.min_ratio) and 0.0 <= self.min_ratio < 1.0):
             raise ValueError(f"min_ratio: expected a number in [0, 1), got {self.min_ratio!r}")
+        if not (np.isfinite(self.min_agreement) and 0.0 <= self.min_agreement <= 1.0):
+            raise ValueError(f"min_agreement: expected a number in [0, 1], got {self.min_agreement!r}")
         if not (np.isfinite(self.min_pixels) and self.min_pixels >= 0.0):
             raise ValueError(f"min_pixels: expected a finite number >= 0, got {self.min_pixels!r}")
         if int(self.bins) != self.bins or self.bins < 2:
@@ -288,6 +296,9 @@ class OverlapOrder:
             w2 = float(min(by_id[a].vertex_widths().max(), by_id[b].vertex_widths().max())) ** 2
             area = self._areas.get(key, (0.0, 0.0))
             self._areas[key] = (area[0] + ev.a_pixels / max(w2, 1.0), area[1] + ev.b_pixels / max(w2, 1.0))
+            n = self._votes.get(key, (0, 0, 0, 0))
+            self._votes[key] = (n[0] + (ev.a_pixels > 0), n[1] + (ev.a_gain > 0), n[2] + (ev.b_pixels > 0),
+                                n[3] + (ev.b_gain > 0))
 
     def evidence(self, a: int, b: int) -> OverlapEvidence:
         """The summed evidence at the joint of parts ``a`` and ``b`` (as ``a``, ``b``)."""
@@ -301,11 +312,13 @@ class OverlapOrder:
         key = (a, b) if a < b else (b, a)
         area = self._areas.get(key, (0.0, 0.0))
         area_a, area_b = area if a < b else area[::-1]
+        n = self._votes.get(key, (0, 0, 0, 0))
+        (n_a, pos_a), (n_b, pos_b) = (n[:2], n[2:]) if a < b else (n[2:], n[:2])
         ra = ev.a_gain / ev.a_total if ev.a_total > 0 else 0.0
         rb = ev.b_gain / ev.b_total if ev.b_total > 0 else 0.0
-        if area_b >= self.min_pixels and rb > self.min_ratio and ra < 0.0:
+        if area_b >= self.min_pixels and rb > self.min_ratio and ra < 0.0 and pos_b >= self.min_agreement * n_b:
             return b
-        if area_a >= self.min_pixels and ra > self.min_ratio and rb < 0.0:
+        if area_a >= self.min_pixels and ra > self.min_ratio and rb < 0.0 and pos_a >= self.min_agreement * n_a:
             return a
         return None
 
