@@ -249,7 +249,7 @@ class OverlapOrder:
 
     Args:
         min_ratio: a part is taken to be in front when the summed gain over the summed
-            total of its disputed pixels exceeds this (default 0.2), the other part's
+            total of its disputed pixels exceeds this (default 0.1), the other part's
             ratio is below 0 (its own disputed pixels are not its shading) and
             ``min_agreement`` of the frames with such pixels showed a gain.
         min_pixels: and at least this many of its disputed pixels were seen, in units of
@@ -261,7 +261,7 @@ class OverlapOrder:
         bins: lateral bins of a shading profile (default 12).
     """
 
-    min_ratio: float = 0.2
+    min_ratio: float = 0.1
     min_pixels: float = 2.0
     min_agreement: float = 0.8
     bins: int = 12
