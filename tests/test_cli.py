@@ -229,38 +229,32 @@ def test_fit_video(seq, tmp_path, capsys):
     assert (tmp_path / "out" / "overlay" / "0002.png").is_file()
 
 
-def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, monkeypatch):
+def _fit_with_and_without(flag, argument, seq, tmp_path, capsys, monkeypatch):
+    """Run ``artseg fit`` on 3 frames without and with ``flag``; the values of
+    ``run_sequence``'s keyword ``argument`` in the two calls."""
     import torch_artseg.pipeline as pipeline
 
     seen = []
     real = pipeline.run_sequence
 
-    def spy(*args, segmenter=None, **kwargs):
-        seen.append(segmenter)
-        return real(*args, segmenter=segmenter, **kwargs)
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get(argument, "not given"))
+        return real(*args, **kwargs)
 
     monkeypatch.setattr(pipeline, "run_sequence", spy)
     write_synthetic_frames(seq.frames[:3], tmp_path / "in")
-    for flag in ([], ["--moving-camera"]):
-        rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / f"out{len(flag)}"), "-q", *FAST, *flag])
+    for extra in ([], [flag]):
+        rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / f"out{len(extra)}"), "-q", *FAST, *extra])
         assert rc == 0, capsys.readouterr().err
+    return seen
+
+
+def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, monkeypatch):
+    seen = _fit_with_and_without("--moving-camera", "segmenter", seq, tmp_path, capsys, monkeypatch)
     assert seen[0] is None  # the default segmenter (with its memory)
     assert seen[1].background_memory == 0
 
 
 def test_nearest_labels_turns_the_overlap_order_off(seq, tmp_path, capsys, monkeypatch):
-    import torch_artseg.pipeline as pipeline
-
-    seen = []
-    real = pipeline.run_sequence
-
-    def spy(*args, overlap=True, **kwargs):
-        seen.append(overlap)
-        return real(*args, overlap=overlap, **kwargs)
-
-    monkeypatch.setattr(pipeline, "run_sequence", spy)
-    write_synthetic_frames(seq.frames[:3], tmp_path / "in")
-    for flag in ([], ["--nearest-labels"]):
-        rc = main(["fit", str(tmp_path / "in"), "--out", str(tmp_path / f"out{len(flag)}"), "-q", *FAST, *flag])
-        assert rc == 0, capsys.readouterr().err
+    seen = _fit_with_and_without("--nearest-labels", "overlap", seq, tmp_path, capsys, monkeypatch)
     assert seen == [True, False]
