@@ -184,27 +184,3 @@ def test_decisions_hold_with_capsules_fitted_2px_off(draw, front, off):
                AxisSegment(2, j, segs[1].end, segs[1].half_width + 1.5)]
         order.update(img, label_pixels(truth > 0, fit, margin=math.inf), fit, [(1, 2, j)])
     assert order.front(1, 2) == front
-
-
-def _falloff(img, truth, light, strong):
-    """The object's pixels of ``img`` lit by a light at ``light`` (x, y) that falls off over
-    the object: 0.4 to 2 times over 40 px (``strong``), else 0.8 to 1.2 times over 60 px."""
-    yy, xx = np.mgrid[0:H, 0:W].astype(float)
-    r2 = (xx - light[0]) ** 2 + (yy - light[1]) ** 2
-    g = 0.4 + 1.6 * np.exp(-r2 / (2 * 40.0 ** 2)) if strong else 0.8 + 0.4 * np.exp(-r2 / (2 * 60.0 ** 2))
-    return np.where((truth > 0)[..., None], img * g[..., None], img)
-
-
-@pytest.mark.parametrize("light", [(80.0, 60.0), (140.0, 100.0), (80.0, 0.0)])
-@pytest.mark.parametrize("draw,front,strong", [("nearest", None, True), ("sphere", None, True),
-                                               ("nearest", None, False), ("b", 2, False), ("a", 1, False)])
-def test_a_light_falling_off_along_the_object(light, draw, front, strong):
-    """The profiles follow the shading's trend with the distance from the joint: without
-    it the strong falloff decides a front on four of these six nearest- and sphere-shaded
-    scenes (the lights at (140, 100) and (80, 0))."""
-    order = OverlapOrder()
-    for seed in range(10):
-        img, truth, segs = _scene(draw, seed=seed)
-        img = _falloff(img, truth, light, strong)
-        order.update(img, label_pixels(truth > 0, segs, margin=math.inf), segs, [(1, 2, JOINT)])
-    assert order.front(1, 2) == front

@@ -119,23 +119,16 @@ def _profile(img: np.ndarray, s: np.ndarray, bins: int) -> np.ndarray | None:
     return prof
 
 
-def _bin_index(s: np.ndarray, bins: int) -> np.ndarray:
-    return np.clip(((np.clip(s, -1.0, 1.0) + 1.0) * 0.5 * bins).astype(int), 0, bins - 1)
-
-
-def _residual(img: np.ndarray, s: np.ndarray, model: tuple, tau: np.ndarray) -> np.ndarray:
-    """Squared colour residuals ``(N,)`` of the pixels ``img (N, C)`` at lateral
-    coordinates ``s (N,)`` and distances ``tau (N,)`` from the joint under a part's
-    ``(profile (bins, C), slope (C,), tau0)``."""
-    prof, slope, tau0 = model
-    pred = prof[_bin_index(s, prof.shape[0])] + (tau - tau0)[:, None] * slope
-    return ((img - pred) ** 2).sum(-1)
+def _residual(img: np.ndarray, s: np.ndarray, prof: np.ndarray) -> np.ndarray:
+    bins = prof.shape[0]
+    idx = np.clip(((np.clip(s, -1.0, 1.0) + 1.0) * 0.5 * bins).astype(int), 0, bins - 1)
+    return ((img - prof[idx]) ** 2).sum(-1)
 
 
 def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, seg_b: AxisSegment,
                      joints: Sequence[np.ndarray], *, segments: Sequence[AxisSegment] = (), bins: int = 12,
                      core: float = 0.3, inset: float = 1.0, stride: int = 2,
-                     body_only: bool = True, trend: bool = True) -> OverlapEvidence:
+                     body_only: bool = True) -> OverlapEvidence:
     """One frame's evidence on which of the joined parts ``seg_a``, ``seg_b`` is in front
     where their capsules overlap (see the module's docstring).
 
@@ -161,10 +154,6 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
             that shades each pixel by its nearest link shades a round end as a sphere,
             which no lateral profile explains. Profiles are learnt beside the
             centrelines only, always.
-        trend: a profile also follows the shading's linear trend with the distance from
-            the joint (one slope per channel, fitted to what the lateral profile leaves),
-            so that a light falling off along the object does not make the part nearer
-            the light explain the other's pixels (default True).
     """
     img = np.asarray(image)
     lab = np.asarray(labels)
@@ -199,19 +188,10 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
             sel &= np.hypot(gx - p[0], gy - p[1]) > reach_own
         if sel.sum() < 2 * bins:
             return _NONE
-        vals = img[y0:y1 + 1:stride, x0:x1 + 1:stride][sel].astype(np.float64) * scale
-        prof = _profile(vals, s[sel], bins)
+        prof = _profile(img[y0:y1 + 1:stride, x0:x1 + 1:stride][sel].astype(np.float64) * scale, s[sel], bins)
         if prof is None:
             return _NONE
-        # the shading's trend with the distance from the joint (a light's falloff along
-        # the part), fitted to what the lateral profile leaves
-        tau = np.hypot(gx[sel] - pts[0][0], gy[sel] - pts[0][1])
-        slope, tau0 = np.zeros(vals.shape[1]), float(tau.mean())
-        if trend and tau.std() > 0.5 * reach_own:
-            r = vals - prof[_bin_index(s[sel], bins)]
-            dt = tau - tau0
-            slope = (dt[:, None] * r).sum(0) / (dt * dt).sum()
-        profs.append((prof, slope, tau0))
+        profs.append(prof)
     # the disputed pixels, in the joint's neighbourhood at full resolution
     j0 = pts[0]
     reach = 2.0 * float(max(seg_a.vertex_widths().max(), seg_b.vertex_widths().max())) + 1.0
@@ -224,7 +204,6 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
     sd_b, s_b, body_b = _axis_coords(seg_b, gx, gy)
     lw = lab[jy0:jy1 + 1, jx0:jx1 + 1]
     iw = img[jy0:jy1 + 1, jx0:jx1 + 1].astype(np.float64) * scale
-    tau_w = np.hypot(gx - j0[0], gy - j0[1])
     out = []
     for mine, other, sd_mine, prof_mine, prof_other, s_mine, s_other, body_other in (
             (seg_a, seg_b, sd_a, profs[0], profs[1], s_a, s_b, body_b),
@@ -236,8 +215,8 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
         if not d.any():
             out += [0.0, 0.0, 0]
             continue
-        e_mine = _residual(iw[d], s_mine[d], prof_mine, tau_w[d])
-        e_other = _residual(iw[d], s_other[d], prof_other, tau_w[d])
+        e_mine = _residual(iw[d], s_mine[d], prof_mine)
+        e_other = _residual(iw[d], s_other[d], prof_other)
         out += [float((e_other - e_mine).sum()), float((e_other + e_mine).sum()), int(d.sum())]
     return OverlapEvidence(*out)
 
