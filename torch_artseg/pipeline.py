@@ -551,12 +551,12 @@ def run_sequence(
                         rest &= components_touching(visible, near > 0)
                     if rest.any():
                         labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
+                joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 if order is not None and state.joints:
-                    pairs = [(j.a, j.b, x.detach().cpu().numpy().reshape(-1)[:2]) for j, x in state.joints]
+                    pairs = [(j.a, j.b, np.array(xy)) for (j, _), xy in zip(state.joints, joints_xy)]
                     if not merged:  # an occluder's colours would be taken for a profile's
                         order.update(frame, labels, caps, pairs)
                     labels = order.apply(labels, visible, caps, pairs)
-                joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc

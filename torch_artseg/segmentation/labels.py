@@ -8,9 +8,10 @@ model. An object pixel belongs to the part of smallest signed distance
 ``|p - axis| - w`` in pixels (``w`` the half-width at the axis point nearest to
 ``p``): the part whose surface is nearest, as a renderer that draws each link's
 own shape labels its pixels. For two parts of equal widths the boundary at their
-joint is the bisector; :mod:`~torch_artseg.segmentation.overlap` decides from the image
-when one part is drawn over the other there instead. (Before session 12 the distance was measured in each
-part's half-widths, which gave the thinner of two unequal parts too few pixels.)
+joint is the bisector; :mod:`~torch_artseg.segmentation.overlap` decides from the
+image when one part is drawn over the other there instead. (Before session 12 the
+distance was measured in each part's half-widths, which gave the thinner of two
+unequal parts too few pixels.)
 """
 
 from __future__ import annotations

@@ -69,6 +69,21 @@ def _window(segs: Sequence[AxisSegment], shape: tuple[int, int], pad: float) -> 
     return int(x0), int(y0), int(x1), int(y1)
 
 
+def _around(point: np.ndarray, reach: float, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """``(x0, y0, x1, y1)`` (inclusive) of the pixels within ``reach`` px of ``point (2,)``
+    in x and y, clipped to an image of ``shape (H, W)``; None when none is in it."""
+    h, w = shape
+    x0, y0 = max(int(np.floor(point[0] - reach)), 0), max(int(np.floor(point[1] - reach)), 0)
+    x1, y1 = min(int(np.ceil(point[0] + reach)), w - 1), min(int(np.ceil(point[1] + reach)), h - 1)
+    return None if x1 < x0 or y1 < y0 else (x0, y0, x1, y1)
+
+
+def _joint_reach(a: AxisSegment, b: AxisSegment) -> float:
+    """The neighbourhood of a joint where the two parts' capsules may overlap: twice the
+    larger half-width, and a pixel."""
+    return 2.0 * float(max(a.vertex_widths().max(), b.vertex_widths().max())) + 1.0
+
+
 def _axis_coords(seg: AxisSegment, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Signed distance ``sd`` to ``seg``'s capsule, lateral coordinate ``s`` (the offset
     from the nearest centreline piece's line over the half-width there, unclipped) and
@@ -193,12 +208,10 @@ def overlap_evidence(image: np.ndarray, labels: np.ndarray, seg_a: AxisSegment, 
             return _NONE
         profs.append(prof)
     # the disputed pixels, in the joint's neighbourhood at full resolution
-    j0 = pts[0]
-    reach = 2.0 * float(max(seg_a.vertex_widths().max(), seg_b.vertex_widths().max())) + 1.0
-    jx0, jy0 = max(int(np.floor(j0[0] - reach)), 0), max(int(np.floor(j0[1] - reach)), 0)
-    jx1, jy1 = min(int(np.ceil(j0[0] + reach)), lab.shape[1] - 1), min(int(np.ceil(j0[1] + reach)), lab.shape[0] - 1)
-    if jx1 < jx0 or jy1 < jy0:
+    near = _around(pts[0], _joint_reach(seg_a, seg_b), lab.shape)
+    if near is None:
         return _NONE
+    jx0, jy0, jx1, jy1 = near
     gy, gx = np.mgrid[jy0:jy1 + 1, jx0:jx1 + 1].astype(np.float64)
     sd_a, s_a, body_a = _axis_coords(seg_a, gx, gy)
     sd_b, s_b, body_b = _axis_coords(seg_b, gx, gy)
@@ -227,19 +240,43 @@ def relabel_front(labels: np.ndarray, mask: np.ndarray, front: AxisSegment, back
     inside ``front``'s capsule near ``joint (2,)`` (within twice the larger half-width)
     given to ``front.part``: ``front`` drawn over ``back`` at their joint. A new array."""
     out = np.array(labels, copy=True)
-    j = np.asarray(joint, float).reshape(-1)[:2]
-    reach = 2.0 * float(max(front.vertex_widths().max(), back.vertex_widths().max())) + 1.0
-    h, w = out.shape
-    x0, y0 = max(int(np.floor(j[0] - reach)), 0), max(int(np.floor(j[1] - reach)), 0)
-    x1, y1 = min(int(np.ceil(j[0] + reach)), w - 1), min(int(np.ceil(j[1] + reach)), h - 1)
-    if x1 < x0 or y1 < y0:
+    near = _around(np.asarray(joint, float).reshape(-1)[:2], _joint_reach(front, back), out.shape)
+    if near is None:
         return out
+    x0, y0, x1, y1 = near
     gy, gx = np.mgrid[y0:y1 + 1, x0:x1 + 1].astype(np.float64)
     sd, _, _ = _axis_coords(front, gx, gy)
     win = out[y0:y1 + 1, x0:x1 + 1]
     take = (win == back.part) & (sd <= 0.0) & np.asarray(mask, bool)[y0:y1 + 1, x0:x1 + 1]
     win[take] = front.part
     return out
+
+
+@dataclass
+class _Claim:
+    """One part's claim to be in front at a joint, summed over frames: the gain and total
+    of :class:`OverlapEvidence` on its disputed pixels, their number and area (in the
+    narrower part's half-width squared), the frames with such pixels and those of them
+    with a positive gain."""
+
+    gain: float = 0.0
+    total: float = 0.0
+    pixels: int = 0
+    area: float = 0.0
+    frames: int = 0
+    agreeing: int = 0
+
+    def add(self, gain: float, total: float, pixels: int, w2: float) -> None:
+        self.gain += gain
+        self.total += total
+        self.pixels += pixels
+        self.area += pixels / w2
+        self.frames += pixels > 0
+        self.agreeing += gain > 0
+
+    @property
+    def ratio(self) -> float:
+        return self.gain / self.total if self.total > 0 else 0.0
 
 
 @dataclass(kw_only=True)
@@ -265,9 +302,7 @@ class OverlapOrder:
     min_pixels: float = 2.0
     min_agreement: float = 0.8
     bins: int = 12
-    _sums: dict = field(default_factory=dict, repr=False)
-    _areas: dict = field(default_factory=dict, repr=False)
-    _votes: dict = field(default_factory=dict, repr=False)
+    _tally: dict = field(default_factory=dict, repr=False)  # (claimant, other) -> _Claim
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.min_ratio) and 0.0 <= self.min_ratio < 1.0):
@@ -290,36 +325,22 @@ class OverlapOrder:
                 continue
             others = [pts[i]] + [p for k, p in enumerate(pts) if k != i]
             ev = overlap_evidence(image, labels, by_id[a], by_id[b], others, segments=segments, bins=self.bins)
-            key, ev = ((a, b), ev) if a < b else ((b, a), OverlapEvidence(*ev[3:], *ev[:3]))
-            acc = self._sums.get(key)
-            self._sums[key] = ev if acc is None else OverlapEvidence(*(x + y for x, y in zip(acc, ev)))
-            w2 = float(min(by_id[a].vertex_widths().max(), by_id[b].vertex_widths().max())) ** 2
-            area = self._areas.get(key, (0.0, 0.0))
-            self._areas[key] = (area[0] + ev.a_pixels / max(w2, 1.0), area[1] + ev.b_pixels / max(w2, 1.0))
-            n = self._votes.get(key, (0, 0, 0, 0))
-            self._votes[key] = (n[0] + (ev.a_pixels > 0), n[1] + (ev.a_gain > 0), n[2] + (ev.b_pixels > 0),
-                                n[3] + (ev.b_gain > 0))
+            w2 = max(float(min(by_id[a].vertex_widths().max(), by_id[b].vertex_widths().max())) ** 2, 1.0)
+            for key, (gain, total, pixels) in (((a, b), ev[:3]), ((b, a), ev[3:])):
+                self._tally.setdefault(key, _Claim()).add(gain, total, pixels, w2)
 
     def evidence(self, a: int, b: int) -> OverlapEvidence:
         """The summed evidence at the joint of parts ``a`` and ``b`` (as ``a``, ``b``)."""
-        key = (a, b) if a < b else (b, a)
-        ev = self._sums.get(key, _NONE)
-        return ev if a < b else OverlapEvidence(*ev[3:], *ev[:3])
+        ca, cb = self._tally.get((a, b), _Claim()), self._tally.get((b, a), _Claim())
+        return OverlapEvidence(ca.gain, ca.total, ca.pixels, cb.gain, cb.total, cb.pixels)
 
     def front(self, a: int, b: int) -> int | None:
         """The part (``a`` or ``b``) in front at their joint, or None (nearest rule)."""
-        ev = self.evidence(a, b)
-        key = (a, b) if a < b else (b, a)
-        area = self._areas.get(key, (0.0, 0.0))
-        area_a, area_b = area if a < b else area[::-1]
-        n = self._votes.get(key, (0, 0, 0, 0))
-        (n_a, pos_a), (n_b, pos_b) = (n[:2], n[2:]) if a < b else (n[2:], n[:2])
-        ra = ev.a_gain / ev.a_total if ev.a_total > 0 else 0.0
-        rb = ev.b_gain / ev.b_total if ev.b_total > 0 else 0.0
-        if area_b >= self.min_pixels and rb > self.min_ratio and ra < 0.0 and pos_b >= self.min_agreement * n_b:
-            return b
-        if area_a >= self.min_pixels and ra > self.min_ratio and rb < 0.0 and pos_a >= self.min_agreement * n_a:
-            return a
+        ca, cb = self._tally.get((a, b), _Claim()), self._tally.get((b, a), _Claim())
+        for part, mine, other in ((b, cb, ca), (a, ca, cb)):
+            if mine.area >= self.min_pixels and mine.ratio > self.min_ratio and other.ratio < 0.0 \
+                    and mine.agreeing >= self.min_agreement * mine.frames:
+                return part
         return None
 
     def apply(self, labels: np.ndarray, mask: np.ndarray, segments: Sequence[AxisSegment],
