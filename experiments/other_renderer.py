@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import result_row, write_rows  # noqa: E402
+from decomposition import _read_png_labels, label_accuracy, result_row, write_rows  # noqa: E402
 
 from torch_artseg.data import random_chain  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
@@ -50,9 +50,44 @@ STYLES = {
 SS = 4  # supersampling factor
 
 
-def render(seq, rng: np.random.Generator, style: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Frames ``(T, H, W, 3)`` uint8 RGB and labels ``(T, H, W)`` uint8 (0 background,
-    ``k`` link k, the later link where two overlap) of ``seq``'s chain in ``style``."""
+def occluder_path(seq, rng: np.random.Generator, when: str) -> dict:
+    """An occluder of this renderer's own kind for ``seq``: a shaded ellipse (semi-axes
+    10-22 by 22-45 px) of a colour far from any the object gets, crossing a random link's
+    middle at the middle of its 10-25 frames, on a straight path across that link.
+    ``when``: ``"late"`` puts it after every joint has bent past 15 degrees (the paper's
+    Fig. 6), ``"mid"`` in the middle of the sequence (during the bends)."""
+    T = seq.frames.shape[0]
+    n = int(rng.integers(10, 26))
+    if when == "late":
+        bent = seq.bend_frame()
+        past = int(np.where(bent < 0, 0, bent).max())
+        start = int(np.clip(rng.integers(past + 1, max(past + 2, T - n)), 0, T - n))
+    elif when == "mid":
+        start = int(np.clip(T // 2 - n // 2 + rng.integers(-5, 6), 0, T - n))
+    else:
+        raise ValueError(f"when: expected 'late' or 'mid', got {when!r}")
+    t_mid = start + n // 2
+    V = seq.link_axes[t_mid]
+    k = int(rng.integers(0, V.shape[0] - 1))
+    centre = V[k] + rng.uniform(0.3, 0.7) * (V[k + 1] - V[k])
+    u = (V[k + 1] - V[k]) / np.linalg.norm(V[k + 1] - V[k])
+    across = np.array([-u[1], u[0]]) * rng.choice([-1.0, 1.0])
+    ang = rng.uniform(-0.6, 0.6)
+    d = np.array([math.cos(ang) * across[0] - math.sin(ang) * across[1],
+                  math.sin(ang) * across[0] + math.cos(ang) * across[1]])
+    travel = rng.uniform(80.0, 140.0)
+    hue = rng.choice([(0.15, 0.75, 0.25), (0.85, 0.75, 0.1), (0.7, 0.2, 0.8), (0.1, 0.7, 0.7)])
+    return dict(start=start, end=start + n, p0=centre - 0.5 * travel * d, p1=centre + 0.5 * travel * d,
+                axes=(rng.uniform(10.0, 22.0), rng.uniform(22.0, 45.0)), angle=rng.uniform(0, math.pi),
+                rgb=np.array(hue))
+
+
+def render(seq, rng: np.random.Generator, style: dict, occluder: dict | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frames ``(T, H, W, 3)`` uint8 RGB, labels ``(T, H, W)`` uint8 (0 background or
+    hidden, ``k`` link k, the later link where two overlap) and the occluder's mask
+    ``(T, H, W)`` bool of ``seq``'s chain in ``style``, with ``occluder``
+    (:func:`occluder_path`) drawn over it (casting its own shadow in a shadow style)."""
     T = seq.frames.shape[0]
     H, W = seq.frames.shape[1:3]
     V = seq.link_axes  # (T, K+1, 2): base end, joints, tip
@@ -76,7 +111,7 @@ def render(seq, rng: np.random.Generator, style: dict) -> tuple[np.ndarray, np.n
         obj = np.array([0.8, 0.3, 0.2]) if rng.uniform() < 0.5 else np.array([0.2, 0.5, 0.8])
     light = np.array([math.cos(rng.uniform(0, 2 * math.pi)), math.sin(rng.uniform(0, 2 * math.pi))])
     elev, amb = style.get("elev", math.radians(31)), style.get("ambient", 0.35)
-    frames, labels = [], []
+    frames, labels, occ_masks = [], [], []
     for t in range(T):
         lab = np.zeros((H * SS, W * SS), np.uint8)
         shade = np.zeros((H * SS, W * SS), np.float32)
@@ -108,6 +143,25 @@ def render(seq, rng: np.random.Generator, style: dict) -> tuple[np.ndarray, np.n
         img[sel] = shade[sel][:, None] * obj
         if style.get("specular"):
             img[sel] += (np.clip(shade[sel] - 0.9, 0, None) * 3)[:, None]
+        om = np.zeros((H * SS, W * SS), bool)
+        if occluder is not None and occluder["start"] <= t < occluder["end"]:
+            f = (t - occluder["start"]) / max(occluder["end"] - occluder["start"] - 1, 1)
+            c = (1 - f) * occluder["p0"] + f * occluder["p1"]
+            ca, sa = math.cos(occluder["angle"]), math.sin(occluder["angle"])
+            ea, eb = occluder["axes"]
+            ex = ((xx - c[0]) * ca + (yy - c[1]) * sa) / ea
+            ey = (-(xx - c[0]) * sa + (yy - c[1]) * ca) / eb
+            rr = ex * ex + ey * ey
+            om = rr <= 1.0
+            if style.get("shadow"):  # its shadow falls on the object and the background
+                sh = cv2.warpAffine(om.astype(np.float32), M, (W * SS, H * SS))
+                sh = cv2.GaussianBlur(sh, (0, 0), style.get("shadow_blur", 1.0) * SS)
+                img = img * (1 - 0.45 * sh[..., None])
+            nz = np.sqrt(np.clip(1 - rr, 0, 1))  # ellipsoid normal's z, then in-plane parts
+            lam_o = amb + (1 - amb) * np.clip(nz * math.sin(elev) + (ex * light[0] + ey * light[1]) * 0.5
+                                              * math.cos(elev), 0, None)
+            img[om] = lam_o[om][:, None] * occluder["rgb"]
+            lab[om] = 0
         small = cv2.resize(img.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
         small = small + rng.normal(0, style.get("noise", 4) / 255, small.shape)
         u8 = np.clip(small * 255 + 0.5, 0, 255).astype(np.uint8)
@@ -116,7 +170,8 @@ def render(seq, rng: np.random.Generator, style: dict) -> tuple[np.ndarray, np.n
             u8 = cv2.imdecode(enc, cv2.IMREAD_COLOR)[..., ::-1]
         frames.append(u8)
         labels.append(lab[SS // 2::SS, SS // 2::SS])  # the label at each pixel's centre
-    return np.stack(frames), np.stack(labels)
+        occ_masks.append(om[SS // 2::SS, SS // 2::SS])
+    return np.stack(frames), np.stack(labels), np.stack(occ_masks)
 
 
 def main(argv=None) -> int:
@@ -125,6 +180,11 @@ def main(argv=None) -> int:
     ap.add_argument("--styles", default=",".join(STYLES))
     ap.add_argument("--seeds", default="40,41,42,43")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--occluder", choices=("late", "mid"), default=None,
+                    help="draw an occluder of this renderer's kind crossing the chain after the bends "
+                         "('late', as in the paper's Fig. 6) or during them ('mid'); the CSV then also has "
+                         "the label accuracy on the occluded frames (visible object pixels) and the "
+                         "fraction of occluder pixels labelled as a part")
     args = ap.parse_args(argv)
     styles = args.styles.split(",")
     unknown = [s for s in styles if s not in STYLES]
@@ -139,7 +199,9 @@ def main(argv=None) -> int:
         for s in (int(x) for x in args.seeds.split(",")):
             for n_links in (2, 3):
                 seq = random_chain(n_links, seed=s + 10 * n_links)
-                frames, labels = render(seq, np.random.default_rng(1000 * si + s), STYLES[st])
+                occ = None if args.occluder is None else \
+                    occluder_path(seq, np.random.default_rng(77000 + 1000 * si + 10 * s + n_links), args.occluder)
+                frames, labels, occ_mask = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], occ)
                 name = f"{st}_{n_links}_s{s}"
                 fd = root / name / "frames"
                 fd.mkdir(parents=True, exist_ok=True)
@@ -148,10 +210,16 @@ def main(argv=None) -> int:
                 out = root / name / "result"
                 res = run_sequence(open_frames(fd), out)
                 row = result_row(name, seq, out, res, truth=labels)
+                if occ is not None:
+                    pred = _read_png_labels(out / "labels", labels.shape[0])
+                    on = occ_mask.reshape(len(occ_mask), -1).any(-1)
+                    row["occluded_frames"] = f"{occ['start']}-{occ['end'] - 1}"
+                    row["label_acc_occluded_frames"] = round(label_accuracy(labels[on], pred[on]), 4)
+                    row["occluder_labelled"] = round(float((pred[occ_mask] != 0).mean()), 4)
                 rows.append(row)
                 print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    path = Path("experiments/out/other_renderer.csv") if args.out == ap.get_default("out") \
-        else root / "other_renderer.csv"
+    stem = "other_renderer" if args.occluder is None else f"other_renderer_occluder_{args.occluder}"
+    path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
 
