@@ -675,3 +675,74 @@ def test_a_coasting_part_turns_with_what_it_sees_of_itself(swing, arm_contours):
         err = (float(st.params.pose.rotation[i]) - np.arctan2(-d[0], d[1]) + np.pi / 2) % np.pi - np.pi / 2
         errors.append(abs(np.degrees(err)))
     assert (max(errors) < 3.0) == swing and (max(errors) > 8.0) != swing, errors
+
+
+def _bend_then_hold(frames, *, stop):
+    """A 2-link arm that bends at 1.5 degrees a frame from frame 5 until ``stop`` degrees,
+    then holds still."""
+    t = np.arange(frames, dtype=np.float64)
+    a = np.radians(np.minimum(1.5 * np.clip(t - 5.0, 0.0, None), stop))
+    return render_chain(lengths=[90.0, 80.0], radii=[12.0, 10.0], joint_angles=a[:, None],
+                        base_xy=(70.0, 150.0), base_angle=-0.4, seed=5)
+
+
+@pytest.mark.parametrize("still", [10, None])
+def test_a_joint_whose_parts_stop_turning_is_established_at_its_kink(still):
+    """A bend that stops soon after its split turns the parts by less than
+    joint_min_rotation: the motion never locates the joint. Once its parts have held still
+    for joint_still_frames frames it is established with the split's kink as prior, near the
+    truth; without that rule it never is."""
+    seq = _bend_then_hold(50, stop=30.0)
+    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(joint_still_frames=still))
+    errs = []
+    for t in range(50):
+        s = seg.segment(seq.frames[t])
+        st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+        errs += [float(np.linalg.norm(x.numpy() - seq.joints[t, 0])) for _, x in st.joints]
+    assert len(tr.parts) == 2 and len(tr.joints) == 1
+    if still is None:
+        assert not tr.joints[0].established
+    else:
+        assert tr.joints[0].established and len(errs) >= 10
+        assert float(np.median(errs)) < 2.5
+
+
+def test_joint_still_options_are_checked():
+    with pytest.raises(ValueError, match="joint_still_frames"):
+        TrackerOptions(joint_still_frames=2)
+    with pytest.raises(ValueError, match="joint_still_rotation"):
+        TrackerOptions(joint_still_rotation=0.0)
+
+
+@pytest.mark.parametrize("misfit", [True, False])
+def test_a_part_whose_shape_falls_behind_keeps_its_contour(misfit, monkeypatch):
+    """A lone part over a 3-link chain bending into a Z, not allowed to split (as while an
+    occluder hides it): its one bend cannot follow, it fits to several px. The gate allows
+    for that misfit (gate_misfit) and the part keeps its contour and stays on the object;
+    without it the part gates out its own data and follows what is left."""
+    t = np.arange(45.0)
+    a = np.radians(np.minimum(3.0 * np.clip(t - 5, 0, None), 65))
+    seq = render_chain(lengths=[59, 82, 79], radii=[[12.5, 9.5], [7.5, 10.7], [11.1, 7.7]],
+                       joint_angles=np.stack([-a, 1.1 * a], -1), base_xy=(60.0, 80.0), base_angle=0.5, seed=3)
+    gate, acc = ArticulatedTracker._gate, []
+
+    def spy(self, *args, **kwargs):
+        out = gate(self, *args, **kwargs)
+        if out is not None:
+            acc.append(float(out.float().mean()))
+        return out
+
+    monkeypatch.setattr(ArticulatedTracker, "_gate", spy)
+    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(gate_misfit=misfit))
+    far = 0.0
+    for k in range(45):
+        s = seg.segment(seq.frames[k])
+        tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)), allow_split=False,
+                occluded=False)
+        ys, xs = np.nonzero(seq.labels[k])
+        far = max(far, float(np.linalg.norm(tr.parts[0].params.pose.translation[0].numpy()
+                                            - [xs.mean(), ys.mean()])))
+    if misfit:
+        assert min(acc) > 0.9 and far < 40.0
+    else:
+        assert min(acc) < 0.5

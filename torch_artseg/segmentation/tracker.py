@@ -145,8 +145,26 @@ class TrackerOptions:
     joint_settle_scale: in the younger part's first joint_settle_frames frames (default 5)
     its pose is still settling after its split; the joint's noise there is
     joint_settle_scale times larger (default 3; 1: no difference).
+    joint_still_frames / joint_still_rotation / joint_still_noise: a joint whose parts have
+    stopped turning cannot be located from their motion (eq. 8 leaves it undetermined
+    along the motion's null space), however long it is watched: when its last
+    joint_still_frames frames that locate it (default 10; None: wait for the motion) span
+    less than joint_still_rotation of relative rotation (default 3 degrees) and it has not
+    turned joint_min_rotation, it is established from those frames with its split's kink
+    as prior, joint_still_noise half-widths (default 0.5) loose (a chain that bent while
+    hidden and then held still; a bend that stops soon after its split).
     gate_prob: chi-square gate of the data around each part's predicted contour (None:
     no gating); data outside every part's gate exert no force (an occluder's edges).
+    gate_width: the gate's allowance, in half-widths, for the change of shape that the
+    pose filter does not predict; gate_misfit: a lone part's gate also allows for its last
+    rms error of fit, in frames not known to be occluded (default True; False: only
+    gate_width and the pose's uncertainty. A
+    lone part over a chain that bent into a Z while an occluder hid it fitted its data to
+    3-5 px, gated out its own contour down to 25 % of it, followed what was left and left
+    the image. Not with neighbours: a part's misfit is then often their data, and on an
+    occluded 3-link chain the wider gate took more of them, the misfit grew and the part
+    split in two; nor in occluded frames, where the gate keeps the occluder's edges out:
+    there it moved an occluded chain's split by a frame and its joint by 1.7 px).
     pose_noise / motion_noise: the pose filter's measurement noise and process noise
     (acceleration), in half-widths (translations) and in half-widths per half-length
     (angles). coast_fraction: a part keeping less than this fraction of its usual data
@@ -196,6 +214,9 @@ class TrackerOptions:
     joint_resplit_noise: float = 10.0
     joint_settle_frames: int = 5
     joint_settle_scale: float = 3.0
+    joint_still_frames: int | None = 10
+    joint_still_rotation: float = math.radians(3.0)
+    joint_still_noise: float = 0.5
     pin_coasting: bool = True
     hold_unestablished: bool = True
     swing_coasting: bool = True
@@ -212,6 +233,7 @@ class TrackerOptions:
     motion_noise: float = 0.15
     coast_fraction: float = 0.35
     gate_width: float = 0.1
+    gate_misfit: bool = True
     max_coast: int = 4
     velocity_damping: float = 0.7
     reacquire_fraction: float | None = 0.1
@@ -235,6 +257,13 @@ class TrackerOptions:
         if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
                                   and math.isfinite(v) and v >= 0):
             raise ValueError(f"joint_zone_margin: expected None or a finite number >= 0, got {v!r}")
+        v = self.joint_still_frames
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
+            raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
+        for name in ("joint_still_rotation", "joint_still_noise"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
 
 
 @dataclass
@@ -738,7 +767,7 @@ class ArticulatedTracker:
         init, cov = self._predict()
         ids = [p.id for p in self.parts]
         u_s = contour_u_even(init.shape, self.options.n_samples)  # shared by the gate and the fit
-        accept = self._gate(points, init, cov, u_s)
+        accept = self._gate(points, init, cov, u_s, occluded=bool(occluded))
         model, weights, rms = self._fit(points, init, ids, accept=accept, occluded=bool(occluded), u_s=u_s)
         self._store(model, rms)
         self._pin_coasting()
@@ -846,10 +875,13 @@ class ArticulatedTracker:
             covs.append(st.P[:3, :3])
         return cat_params(preds), covs
 
-    def _gate(self, points: Tensor, init: PartParams, covs: list, u_s: Tensor) -> Tensor | None:
+    def _gate(self, points: Tensor, init: PartParams, covs: list, u_s: Tensor, *,
+              occluded: bool = False) -> Tensor | None:
         """``(K, N)`` bool: data inside each part's chi-square gate around its predicted
         contour (the search region; ``u_s (K, n_samples)`` its samples' model coordinates).
-        None when gating is off or nothing is predicted."""
+        ``occluded``: the frame is known to be occluded (a lone part's gate then allows
+        nothing for its misfit, ``TrackerOptions.gate_misfit``). None when gating is off or
+        nothing is predicted."""
         o = self.options
         if o.gate_prob is None or all(c is None for c in covs):
             return None
@@ -869,8 +901,16 @@ class ArticulatedTracker:
             # + lever arm x angle
             hw = p.half_width()[0]
             # allowance for the shape change the pose filter does not predict (a
-            # fraction of the width), plus the predicted pose's uncertainty
-            var = (o.gate_width * hw) ** 2 + 0.5 * (P[0, 0] + P[1, 1]) + lever2 * P[2, 2]
+            # fraction of the width) and, for a lone part in a frame not known to be
+            # occluded, for its own last error of fit (a model that explains its data
+            # only to r px cannot predict them better: without it, a part whose shape
+            # falls behind its data gates out its own contour, fits what is left and
+            # loses the rest; with neighbours, a part's misfit is often their data, and
+            # a wider gate would take more of them; in an occluded frame the gate is
+            # what keeps the occluder's edges out), plus the predicted pose's uncertainty
+            hist = self.parts[k].rms_history
+            misfit = hist[-1] if o.gate_misfit and K == 1 and hist and not occluded else 0.0
+            var = (o.gate_width * hw) ** 2 + misfit ** 2 + 0.5 * (P[0, 0] + P[1, 1]) + lever2 * P[2, 2]
             accept[k] = corr.sq_dist[k] / var <= thr
             if self.parts[k].coast_frames >= o.max_coast:
                 accept[k] = True  # coasted too long: search everywhere again
@@ -1265,7 +1305,9 @@ class ArticulatedTracker:
         seen = torch.tensor(j.seen, device=c0.device)
         spread = _rotation_spread(R0, R1, seen if int(seen.sum()) >= 3 else None)
         if spread < o.joint_min_rotation and prior is None:
-            return None
+            prior = self._still_prior(j, R0, R1, seen)
+            if prior is None:
+                return None
         noise, prec, _ = self._joint_noise(j, R0, R1)
         noise = noise * self._settle_scale(j.ages).to(noise.dtype).reshape(-1, 1, 1)
         mean = None
@@ -1284,6 +1326,26 @@ class ArticulatedTracker:
             return None
         j.residual = float(rob.estimate.residual)
         return rob.estimate
+
+    def _still_prior(self, j: Joint, R0: Tensor, R1: Tensor, seen: Tensor) -> GaussianState | None:
+        """The split's kink as the prior of a joint whose parts have stopped turning
+        (``TrackerOptions.joint_still_frames``), None while they may still turn. ``R0, R1
+        (T, d, d)``: the joint's recorded zone rotations; ``seen (T,)`` bool: its frames that
+        locate it."""
+        o = self.options
+        if o.joint_still_frames is None:
+            return None
+        idx = torch.nonzero(seen).flatten()
+        idx = idx[idx >= j.stale][-o.joint_still_frames:]
+        if idx.numel() < o.joint_still_frames:
+            return None
+        rel = matrix_to_angle(R0[idx].transpose(-1, -2) @ R1[idx])
+        rel = wrap_angle(rel - rel[0])
+        if float(rel.max() - rel.min()) >= o.joint_still_rotation:
+            return None
+        hw = min(float(self.part(pid).params.half_width()[0]) for pid in (j.a, j.b))
+        x = torch.cat([j.p_a, j.p_b])
+        return GaussianState(x, torch.eye(x.numel(), dtype=x.dtype, device=x.device) * (o.joint_still_noise * hw) ** 2)
 
     def _update_joints(self, t: int, *, occluded: bool = False) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
