@@ -151,6 +151,42 @@ def test_close_colour_occluder_is_found_and_cut_out():
     assert (st.mask & occ).sum() < 0.02 * occ.sum()
 
 
+@pytest.mark.parametrize("cone", [4.0, None])
+def test_an_occluder_inside_the_highlights_spread_is_off_the_objects_colour_cone(cone):
+    """A blue object whose highlights clip to white: its RGB Gaussian stretches from dark
+    blue to white, and a dark yellow occluder lies inside it. The yellow is off the
+    object's dichromatic cone (body colour shaded plus white): found and cut out with the
+    cone test, taken for the object without it."""
+    rng = np.random.default_rng(5)
+    det = OcclusionDetector(colours=ColourModel(cone=cone))
+    for g in (0.99, 1.0, 1.01):
+        frame, obj, _, _ = _scene(rng, gain=g, albedo=(0.2, 0.5, 0.8), specular=1.0)
+        assert det.learn(frame, obj)
+    frame, obj, occ, back = _scene(rng, albedo=(0.2, 0.5, 0.8), specular=1.0, occluder=(100, 70, 20, 13),
+                                   occ_rgb=(0.4, 0.35, 0.05))
+    assert np.median(det.colours.distance2(frame[occ])) < det.colours.threshold  # inside the Gaussian
+    st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
+    if cone is None:
+        assert not st.occluded
+    else:
+        assert st.occluded and (st.mask & occ).sum() < 0.02 * occ.sum()
+        assert (st.mask & obj & ~occ).sum() > 0.9 * (obj & ~occ).sum()
+
+
+def test_the_colour_cone_holds_a_shaded_highlighted_object():
+    """The object's own colours (shading, clipped highlights) lie on its cone: no pixel of
+    it is foreign by the cone test; the distance is 0 on the cone's two edges."""
+    rng = np.random.default_rng(6)
+    cm = ColourModel()
+    frame, obj, _, _ = _scene(rng, albedo=(0.2, 0.5, 0.8), specular=1.0)
+    assert cm.update(frame, obj)
+    on = np.stack([0.5 * cm.body, np.full(3, 0.4), 0.3 * cm.body + 0.2], 0)
+    assert np.allclose(cm.cone_distance(on), 0.0, atol=1e-12)
+    assert cm.cone_distance(np.array([[1.0, 0.0, 0.0]]))[0] > 0.3
+    fp = cm.foreign(frame, obj)
+    assert fp.fraction == 0.0
+
+
 def test_occluder_beside_the_object_is_dropped_without_flag():
     rng = np.random.default_rng(4)
     det = _learnt(rng)
@@ -208,7 +244,8 @@ def test_foreign_before_learning_and_shapes():
 
 
 @pytest.mark.parametrize("kw", [dict(threshold=0.0), dict(band=-1.0), dict(min_blob=1.0), dict(reach=-1.0),
-                                dict(min_pixels=2), dict(min_shade=1.0), dict(min_shade=-0.1)])
+                                dict(min_pixels=2), dict(min_shade=1.0), dict(min_shade=-0.1), dict(cone=0.0),
+                                dict(cone_floor=-1.0)])
 def test_colour_model_rejects_bad_options(kw):
     with pytest.raises(ValueError):
         ColourModel(**kw)

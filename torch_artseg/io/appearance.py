@@ -42,6 +42,9 @@ from .silhouette import largest_component
 __all__ = ["ColourModel", "ForeignPixels", "OcclusionDetector", "OcclusionState"]
 
 _DISC3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+#: A colour with a channel at or above this (of 1) is clipped by the sensor: a highlight
+#: there leaves the dichromatic cone, so the cone test neither learns from nor tests it.
+_CLIPPED = 0.97
 
 
 def _check_frame_mask(frame: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,6 +106,16 @@ class ColourModel:
             occluder's shaded side, whose colour may come close to the object's), in
             units of the blob's equivalent radius ``sqrt(area / pi)`` (default 1.0; at
             least ``band`` px).
+        cone: a pixel is also foreign when its colour lies off the object's dichromatic cone
+            (the colours ``a * body + b * white``, ``a, b >= 0``: the body colour shaded, plus
+            a white illuminant's highlight; ``body`` the direction of the object's median
+            colour) by more than ``cone`` times the 90th percentile of the object's own
+            distances to it (and at least 3 grey levels; colours with a clipped channel,
+            >= 0.97, are neither learnt nor tested), and its squared Mahalanobis
+            distance exceeds ``cone_floor`` (default 4.0; None: the Gaussian test only;
+            cone_floor default 10.0). Highlights stretch the Gaussian from the body colour
+            to white: a yellow occluder on a blue, highlighted link lay at squared distances
+            14-55 (threshold 50), and was taken for the object.
         min_shade: the darkest shade of a blob's colour that its growth takes for the
             occluder's shaded side, as a fraction of its median colour (default 0.2). With 0
             (until session 13) the shade line ran through black, and a dark object's pixels
@@ -113,7 +126,7 @@ class ColourModel:
 
     def __init__(self, *, rate: float = 0.3, threshold: float = 50.0, min_pixels: int = 50,
                  band: float = 4.0, min_blob: float = 0.002, reach: float = 1.0,
-                 min_shade: float = 0.2) -> None:
+                 min_shade: float = 0.2, cone: float | None = 4.0, cone_floor: float = 10.0) -> None:
         if not 0 < rate <= 1:
             raise ValueError(f"rate: expected in (0, 1], got {rate}")
         if not (np.isfinite(threshold) and threshold > 0):
@@ -131,6 +144,14 @@ class ColourModel:
         if not 0 <= min_shade < 1:
             raise ValueError(f"min_shade: expected a fraction of the blob's colour in [0, 1), got {min_shade}")
         self.min_shade = float(min_shade)
+        if cone is not None and not (np.isfinite(cone) and cone > 0):
+            raise ValueError(f"cone: expected None or a factor > 0, got {cone}")
+        if not (np.isfinite(cone_floor) and cone_floor >= 0):
+            raise ValueError(f"cone_floor: expected a squared Mahalanobis distance >= 0, got {cone_floor}")
+        self.cone = None if cone is None else float(cone)
+        self.cone_floor = float(cone_floor)
+        self.body: np.ndarray | None = None  # (3,) unit direction of the body colour
+        self.cone_spread: float | None = None  # the object's own 90th-percentile distance to its cone
         self.mean: np.ndarray | None = None  # (3,)
         self.cov: np.ndarray | None = None  # (3, 3)
         self._icov: np.ndarray | None = None
@@ -143,6 +164,7 @@ class ColourModel:
     def reset(self) -> None:
         """Forget the learnt colour."""
         self.mean = self.cov = self._icov = None
+        self.body = self.cone_spread = None
 
     # ------------------------------------------------------------------ learning
 
@@ -175,14 +197,47 @@ class ColourModel:
             return False
         mu = px.mean(0)
         c = np.cov(px.T) + np.eye(3) * (2.0 / 255.0) ** 2
+        med = np.median(px, axis=0)
+        body = med / max(float(np.linalg.norm(med)), 1e-12)
         if self.mean is None:
             self.mean, self.cov = mu, c
+            self.body = body
         else:
             a = self.rate
             self.mean = (1 - a) * self.mean + a * mu
             self.cov = (1 - a) * self.cov + a * c
+            self.body = (1 - a) * self.body + a * body
+            self.body = self.body / max(float(np.linalg.norm(self.body)), 1e-12)
         self._icov = np.linalg.inv(self.cov)
+        unclipped = px[px.max(1) < _CLIPPED]  # a clipped channel leaves the cone: not its spread
+        if len(unclipped) >= self.min_pixels:
+            spread = float(np.percentile(self.cone_distance(unclipped), 90))
+            self.cone_spread = spread if self.cone_spread is None else \
+                (1 - self.rate) * self.cone_spread + self.rate * spread
         return True
+
+    def cone_distance(self, colours: np.ndarray) -> np.ndarray:
+        """Euclidean distance ``(N,)`` of ``colours (N, 3)`` (uint8, or float in [0, 1]) to
+        the object's dichromatic cone ``{a * body + b * white : a, b >= 0}`` (``white`` =
+        (1, 1, 1) / sqrt 3). Raises RuntimeError before the model is learnt."""
+        self._require()
+        c = _as_unit(np.asarray(colours))
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"colours: expected shape (N, 3), got {c.shape}")
+        m = self.body
+        w = np.full(3, 1.0 / np.sqrt(3.0))
+        best = np.linalg.norm(c, axis=1)  # a = b = 0
+        for e in (m, w):  # one edge of the cone
+            t = np.maximum(c @ e, 0.0)
+            best = np.minimum(best, np.linalg.norm(c - t[:, None] * e, axis=1))
+        G = np.array([[1.0, float(m @ w)], [float(m @ w), 1.0]])
+        if abs(np.linalg.det(G)) > 1e-9:  # the face between them
+            ab = np.linalg.solve(G, np.stack([c @ m, c @ w]))
+            inside = (ab >= 0).all(0)
+            if inside.any():
+                proj = ab[0][:, None] * m + ab[1][:, None] * w
+                best = np.where(inside, np.linalg.norm(c - proj, axis=1), best)
+        return best
 
     # ------------------------------------------------------------------ tests
 
@@ -264,6 +319,12 @@ class ColourModel:
         ys, xs = np.nonzero(mask)
         d2 = self.distance2(frame[ys, xs])
         off = d2 > self.threshold
+        if self.cone is not None and self.body is not None and self.cone_spread is not None:
+            maybe = ~off & (d2 > self.cone_floor) & (_as_unit(frame[ys, xs]).max(1) < _CLIPPED)
+            if maybe.any():
+                i = np.flatnonzero(maybe)
+                far = self.cone_distance(frame[ys[i], xs[i]]) > max(self.cone * self.cone_spread, 3.0 / 255.0)
+                off[i[far]] = True
         if not off.any():
             return none
         if self.band > 0:
