@@ -52,7 +52,8 @@ SS = 4  # supersampling factor
 
 def occluder_path(seq, rng: np.random.Generator, when: str) -> dict:
     """An occluder of this renderer's own kind for ``seq``: a shaded ellipse (semi-axes
-    10-22 by 22-45 px) of a colour far from any the object gets, crossing a random link's
+    10-22 by 22-45 px) of one of four saturated colours (green, yellow, purple, cyan; not
+    chosen against the object's or the background's colour), crossing a random link's
     middle at the middle of its 10-25 frames, on a straight path across that link.
     ``when``: ``"late"`` puts it after every joint has bent past 15 degrees (the paper's
     Fig. 6), ``"mid"`` in the middle of the sequence (during the bends)."""

@@ -112,10 +112,12 @@ class ColourModel:
             colour) by more than ``cone`` times the 90th percentile of the object's own
             distances to it (and at least 3 grey levels; colours with a clipped channel,
             >= 0.97, are neither learnt nor tested), and its squared Mahalanobis
-            distance exceeds ``cone_floor`` (default 4.0; None: the Gaussian test only;
-            cone_floor default 10.0). Highlights stretch the Gaussian from the body colour
-            to white: a yellow occluder on a blue, highlighted link lay at squared distances
-            14-55 (threshold 50), and was taken for the object.
+            distance exceeds ``cone_floor`` (default 4.0; None: the Gaussian test only).
+            Highlights stretch the Gaussian from the body colour to white: a yellow
+            occluder on a blue, highlighted link lay at squared distances 14-55
+            (threshold 50), and was taken for the object.
+        cone_floor: the squared Mahalanobis distance a pixel must exceed before the cone
+            test applies (default 10.0): the object's own common colours are never foreign.
         min_shade: the darkest shade of a blob's colour that its growth takes for the
             occluder's shaded side, as a fraction of its median colour (default 0.2). With 0
             (until session 13) the shade line ran through black, and a dark object's pixels
@@ -317,13 +319,14 @@ class ColourModel:
             return none
         m8 = mask.astype(np.uint8)
         ys, xs = np.nonzero(mask)
-        d2 = self.distance2(frame[ys, xs])
+        px = _as_unit(frame[ys, xs])
+        d2 = self.distance2(px)
         off = d2 > self.threshold
         if self.cone is not None and self.body is not None and self.cone_spread is not None:
-            maybe = ~off & (d2 > self.cone_floor) & (_as_unit(frame[ys, xs]).max(1) < _CLIPPED)
+            maybe = ~off & (d2 > self.cone_floor) & (px.max(1) < _CLIPPED)
             if maybe.any():
                 i = np.flatnonzero(maybe)
-                far = self.cone_distance(frame[ys[i], xs[i]]) > max(self.cone * self.cone_spread, 3.0 / 255.0)
+                far = self.cone_distance(px[i]) > max(self.cone * self.cone_spread, 3.0 / 255.0)
                 off[i[far]] = True
         if not off.any():
             return none

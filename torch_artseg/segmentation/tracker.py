@@ -158,10 +158,9 @@ class TrackerOptions:
     gate_width: the gate's allowance, in half-widths, for the change of shape that the
     pose filter does not predict; gate_misfit: a lone part's gate also allows for its last
     rms error of fit, in frames not known to be occluded (default True; False: only
-    gate_width and the pose's uncertainty. A
-    lone part over a chain that bent into a Z while an occluder hid it fitted its data to
-    3-5 px, gated out its own contour down to 25 % of it, followed what was left and left
-    the image. Not with neighbours: a part's misfit is then often their data, and on an
+    gate_width and the pose's uncertainty. A lone part over a chain that bent into a Z
+    while an occluder hid it fitted its data to 3-5 px, gated out its own contour down to
+    25 % of it, followed what was left and left the image. Not with neighbours: a part's misfit is then often their data, and on an
     occluded 3-link chain the wider gate took more of them, the misfit grew and the part
     split in two; nor in occluded frames, where the gate keeps the occluder's edges out:
     there it moved an occluded chain's split by a frame and its joint by 1.7 px).
@@ -430,13 +429,19 @@ def _frames_of(params: PartParams, sides) -> dict[int, tuple[Tensor, Tensor]]:
     return {side: (Re[k], ce[k]) for k, side in enumerate(sides)}
 
 
+def _relative_turn(R0: Tensor, R1: Tensor) -> Tensor:
+    """``(T,)`` the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each) of each frame minus
+    the first frame's, wrapped to ``(-pi, pi]`` (radians)."""
+    rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
+    return wrap_angle(rel - rel[0])
+
+
 def _rotation_spread(R0: Tensor, R1: Tensor, mask: Tensor | None = None) -> float:
     """Largest change (radians) of the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each)
     from its first value, over the frames in ``mask (T,) bool`` (default all)."""
-    rel = matrix_to_angle(R0.transpose(-1, -2) @ R1)
     if mask is not None:
-        rel = rel[mask]
-    return float(wrap_angle(rel - rel[0]).abs().max())
+        R0, R1 = R0[mask], R1[mask]
+    return float(_relative_turn(R0, R1).abs().max())
 
 
 def reattach_joint_end(j, side: str, child_id: int, xw: Tensor, parent: PartParams, child: PartParams,
@@ -1339,8 +1344,7 @@ class ArticulatedTracker:
         idx = idx[idx >= j.stale][-o.joint_still_frames:]
         if idx.numel() < o.joint_still_frames:
             return None
-        rel = matrix_to_angle(R0[idx].transpose(-1, -2) @ R1[idx])
-        rel = wrap_angle(rel - rel[0])
+        rel = _relative_turn(R0[idx], R1[idx])
         if float(rel.max() - rel.min()) >= o.joint_still_rotation:
             return None
         hw = min(float(self.part(pid).params.half_width()[0]) for pid in (j.a, j.b))
