@@ -1,12 +1,15 @@
 """Round trips: render a synthetic sequence, run the tracker on its contours, compare."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from torch_artseg.data import elastic_rod, render_chain, robot_arm_2link
 from torch_artseg.io import Segmenter, extract_contour
-from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions
+from torch_artseg.geometry.rotations import angle_to_matrix
+from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions, _rotation_spread
 
 
 def _run(seq, frames):
@@ -686,25 +689,54 @@ def _bend_then_hold(frames, *, stop):
                         base_xy=(70.0, 150.0), base_angle=-0.4, seed=5)
 
 
-@pytest.mark.parametrize("still", [10, None])
-def test_a_joint_whose_parts_stop_turning_is_established_at_its_kink(still):
-    """A bend that stops soon after its split turns the parts by less than
-    joint_min_rotation: the motion never locates the joint. Once its parts have held still
-    for joint_still_frames frames it is established with the split's kink as prior, near the
-    truth; without that rule it never is."""
-    seq = _bend_then_hold(50, stop=30.0)
-    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(joint_still_frames=still))
+def _still_run(seq, frames, **options):
+    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(**options))
     errs = []
-    for t in range(50):
+    for t in range(frames):
         s = seg.segment(seq.frames[t])
         st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
         errs += [float(np.linalg.norm(x.numpy() - seq.joints[t, 0])) for _, x in st.joints]
+    return tr, errs
+
+
+@pytest.mark.parametrize("still", [10, None])
+@pytest.mark.parametrize("stop", [16.0, 30.0])
+def test_a_joint_whose_parts_stop_turning_is_established(still, stop):
+    """A bend that stops soon after its split (at 12 degrees) turns the parts by less than
+    joint_min_rotation. Once they have held still for joint_still_frames frames the joint
+    is established: from the motion when they turned joint_still_motion (the 30 degree
+    bend: 18 degrees after the split), else with the split's kink as prior (16 degrees);
+    without the rule it never is."""
+    tr, errs = _still_run(_bend_then_hold(50, stop=stop), 50, joint_still_frames=still)
     assert len(tr.parts) == 2 and len(tr.joints) == 1
     if still is None:
         assert not tr.joints[0].established
     else:
         assert tr.joints[0].established and len(errs) >= 10
-        assert float(np.median(errs)) < 2.5
+        assert float(np.median(errs)) < (1.0 if stop == 30.0 else 3.0)
+
+
+@pytest.mark.parametrize("motion", [math.radians(6.0), None])
+def test_a_still_joint_that_turned_is_located_by_its_motion(motion):
+    """A 27 degree bend that stops: 15 degrees after the split, less than
+    joint_min_rotation, but enough for eq. (8) to place the joint better than the split's
+    kink does (a single frame's corner: about 1.6 px off here)."""
+    tr, errs = _still_run(_bend_then_hold(50, stop=27.0), 50, joint_still_motion=motion)
+    assert tr.joints[0].established
+    med = float(np.median(errs))
+    assert med < 0.6 if motion is not None else med > 1.0
+
+
+def test_rotation_spread_is_the_range_of_the_relative_turn():
+    """A joint that bends 18 degrees one way and then 27 back has turned through 27 degrees
+    (the conditioning of eq. 8 is in the range of rotations it saw), not 18."""
+    deg = torch.tensor([0.0, 10.0, 18.0, 5.0, -9.0], dtype=torch.float64)
+    R0 = angle_to_matrix(torch.full_like(deg, 0.3))
+    R1 = angle_to_matrix(0.3 + torch.deg2rad(deg))
+    assert math.degrees(_rotation_spread(R0, R1)) == pytest.approx(27.0)
+    assert math.degrees(_rotation_spread(R0[:3], R1[:3])) == pytest.approx(18.0)
+    mask = torch.tensor([True, True, True, False, False])
+    assert math.degrees(_rotation_spread(R0, R1, mask)) == pytest.approx(18.0)
 
 
 def test_joint_still_options_are_checked():
@@ -712,6 +744,8 @@ def test_joint_still_options_are_checked():
         TrackerOptions(joint_still_frames=2)
     with pytest.raises(ValueError, match="joint_still_rotation"):
         TrackerOptions(joint_still_rotation=0.0)
+    with pytest.raises(ValueError, match="joint_still_motion"):
+        TrackerOptions(joint_still_motion=-0.1)
 
 
 @pytest.mark.parametrize("misfit", [True, False])

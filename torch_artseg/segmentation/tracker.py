@@ -152,7 +152,12 @@ class TrackerOptions:
     less than joint_still_rotation of relative rotation (default 3 degrees) and it has not
     turned joint_min_rotation, it is established from those frames with its split's kink
     as prior, joint_still_noise half-widths (default 0.5) loose (a chain that bent while
-    hidden and then held still; a bend that stops soon after its split).
+    hidden and then held still; a bend that stops soon after its split); but when it has
+    turned joint_still_motion (default 6 degrees; None: never) it is located by its motion
+    alone, as a joint that turned joint_min_rotation is: on bends of 22-32 degrees that
+    stopped, eq. (8) over 6-18 degrees of turning placed joints within 1.5 px where the
+    kink (a single frame's corner, up to a half-width off along the part next to a link
+    of another width) left them 4-6.5 px off.
     gate_prob: chi-square gate of the data around each part's predicted contour (None:
     no gating); data outside every part's gate exert no force (an occluder's edges).
     gate_width: the gate's allowance, in half-widths, for the change of shape that the
@@ -216,6 +221,7 @@ class TrackerOptions:
     joint_still_frames: int | None = 10
     joint_still_rotation: float = math.radians(3.0)
     joint_still_noise: float = 0.5
+    joint_still_motion: float | None = math.radians(6.0)
     pin_coasting: bool = True
     hold_unestablished: bool = True
     swing_coasting: bool = True
@@ -263,6 +269,10 @@ class TrackerOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+        v = self.joint_still_motion
+        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                  and math.isfinite(v) and v >= 0):
+            raise ValueError(f"joint_still_motion: expected None or a finite number >= 0 (radians), got {v!r}")
 
 
 @dataclass
@@ -437,11 +447,14 @@ def _relative_turn(R0: Tensor, R1: Tensor) -> Tensor:
 
 
 def _rotation_spread(R0: Tensor, R1: Tensor, mask: Tensor | None = None) -> float:
-    """Largest change (radians) of the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each)
-    from its first value, over the frames in ``mask (T,) bool`` (default all)."""
+    """Range (radians) of the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each) over the
+    frames in ``mask (T,) bool`` (default all): its largest minus its smallest value, so
+    that a joint that bends and then straightens again past where it was first seen
+    counts both ways (for a monotonic bend, its change from the first frame)."""
     if mask is not None:
         R0, R1 = R0[mask], R1[mask]
-    return float(_relative_turn(R0, R1).abs().max())
+    rel = _relative_turn(R0, R1)
+    return float(rel.max() - rel.min())
 
 
 def reattach_joint_end(j, side: str, child_id: int, xw: Tensor, parent: PartParams, child: PartParams,
@@ -1313,6 +1326,11 @@ class ArticulatedTracker:
             prior = self._still_prior(j, R0, R1, seen)
             if prior is None:
                 return None
+            if o.joint_still_motion is not None and spread >= o.joint_still_motion:
+                # it turned enough to be located by its motion, which places it better
+                # than the split's kink (a single frame's corner, up to a half-width off
+                # along the part where the links' widths differ)
+                prior = None
         noise, prec, _ = self._joint_noise(j, R0, R1)
         noise = noise * self._settle_scale(j.ages).to(noise.dtype).reshape(-1, 1, 1)
         mean = None

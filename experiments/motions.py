@@ -1,0 +1,182 @@
+"""Generalisation check on motions the generators of :mod:`torch_artseg.data` never make.
+
+The presets' chains start straight, then every joint bends once, monotonically, by
+40-80 degrees over half the sequence or more, while the base drifts by at most 8 px and
+8 degrees. Image sequences from elsewhere move otherwise. This script draws 2- and 3-link
+chains (lengths 50-100 px, radii 7-15 px, straight for the first 5-15 frames) in these
+motion families:
+
+- ``swing``: the whole chain turns about its base end by 30-70 degrees over the
+  sequence (a shoulder), from the first frame on, while the joints bend as usual;
+- ``drift``: the base travels 50-90 px across the image and turns by 10-25 degrees;
+- ``wave``: each joint flexes to 50-85 degrees, then extends back to 40-60 % of that;
+- ``together``: every joint starts bending at the same frame, at the same pace;
+- ``small``: bends of only 22-32 degrees (just past the 15 degrees of the split delay);
+- ``fast``: each bend takes only 6-10 frames (up to about 13 degrees a frame);
+- ``late``: the bends start at frame 28-35 and take 10-15 frames.
+
+Each chain is rendered twice: by the project's renderer (:func:`torch_artseg.data.render_chain`,
+a random scene) and by the second renderer of ``other_renderer.py`` (style ``soft_shadow_jpeg``
+or ``grazing``, alternating with the seed), and measured as in ``decomposition.py``.
+
+Writes ``experiments/out/motions.csv``; ``--families`` and ``--seeds`` choose the runs,
+``--renderer own|other|both`` (default both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from decomposition import result_row, write_rows  # noqa: E402
+from other_renderer import STYLES, render  # noqa: E402
+
+from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
+from torch_artseg.data.synthetic import _place, _random_scene, _segments_clear  # noqa: E402
+from torch_artseg.io import open_frames  # noqa: E402
+from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
+
+FAMILIES = ("swing", "drift", "wave", "together", "small", "fast", "late")
+T = 60
+MARGIN = 10.0
+
+
+def _smooth(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3 - 2 * u)
+
+
+def _ramp(onset: float, duration: float) -> np.ndarray:
+    return _smooth((np.arange(T) - onset) / max(duration, 1.0))
+
+
+def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
+    """Joint angles ``(T, n_joints)``, base shift ``(T, 2)`` and base rotation ``(T,)``."""
+    s = int(rng.integers(5, 16))
+    q = np.zeros((T, n_joints))
+    shift = np.zeros((T, 2))
+    rot = np.zeros(T)
+    sign0 = rng.choice([-1.0, 1.0])
+    same = rng.uniform() < 0.5
+
+    def sign():
+        return sign0 if same else rng.choice([-1.0, 1.0])
+
+    if family == "late":
+        s = int(rng.integers(28, 36))
+    for j in range(n_joints):
+        rest = T - 1 - s
+        onset = s + (0 if j == 0 or family == "together" else int(rng.integers(0, int(0.3 * rest) + 1)))
+        dur = rng.uniform(0.5, 0.85) * max(2.0, T - 1 - onset)
+        amp = math.radians(rng.uniform(40.0, 80.0))
+        if family == "together":
+            dur = rng.uniform(0.5, 0.85) * rest if j == 0 else dur_0
+        if family == "small":
+            amp = math.radians(rng.uniform(22.0, 32.0))
+        elif family == "fast":
+            dur = rng.uniform(6.0, 10.0)
+        elif family == "late":
+            dur = rng.uniform(10.0, 15.0)
+        if j == 0:
+            dur_0 = dur
+        a = sign() * amp
+        if family == "wave":
+            a = sign() * math.radians(rng.uniform(50.0, 85.0))
+            up = rng.uniform(0.3, 0.45) * (T - 1 - onset)
+            back = rng.uniform(0.4, 0.6)
+            q[:, j] = a * (_ramp(onset, up) - (1 - back) * _ramp(onset + up, 0.9 * (T - 1 - onset - up)))
+        else:
+            q[:, j] = a * _ramp(onset, dur)
+    q[:s] = 0.0
+    whole = _smooth(np.arange(T) / (T - 1))
+    if family == "swing":
+        rot = rng.choice([-1.0, 1.0]) * math.radians(rng.uniform(30.0, 70.0)) * whole
+    elif family == "drift":
+        ang = rng.uniform(0, 2 * math.pi)
+        shift = whole[:, None] * rng.uniform(50.0, 90.0) * np.array([math.cos(ang), math.sin(ang)])[None, :]
+        rot = rng.choice([-1.0, 1.0]) * math.radians(rng.uniform(10.0, 25.0)) * whole
+    return dict(q=q, shift=shift, rot=rot, straight=s)
+
+
+def make_sequence(family: str, n_links: int, seed: int):
+    """A chain of ``n_links`` in ``family``'s motion, rendered by the project's renderer
+    (a :class:`~torch_artseg.data.SyntheticSequence` with its ground truth)."""
+    rng = np.random.default_rng(9000 + 100 * FAMILIES.index(family) + 10 * seed + n_links)
+    W, H = 320, 240
+    for _ in range(500):
+        lengths = rng.uniform(50.0, 100.0, size=n_links)
+        radii = np.repeat(rng.uniform(7.0, 15.0, size=(n_links, 1)), 2, axis=1)
+        m = motion(family, n_links - 1, rng)
+        theta0 = rng.uniform(0, 2 * math.pi)
+        local = chain_vertices(lengths, m["q"], m["shift"], theta0 + m["rot"])
+        if not _segments_clear(local, radii):
+            continue
+        vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
+        off = _place(local, vr, W, H, rng, MARGIN)
+        if off is None:
+            continue
+        scene = _random_scene(rng)
+        seq = render_chain(lengths=lengths, radii=radii, joint_angles=m["q"], base_xy=m["shift"] + off,
+                           base_angle=theta0 + m["rot"], image_size=(W, H), object_rgb=scene["object_rgb"],
+                           background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
+                           blur_sigma=scene["blur_sigma"], gain_jitter=scene["gain_jitter"], seed=rng,
+                           name=f"{family}_{n_links}link")
+        seq.info.update(straight_frames=m["straight"])
+        return seq
+    raise RuntimeError(f"{family}: no placement found for seed {seed}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="experiments/out/motions")
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--renderer", choices=("own", "other", "both"), default="both")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    fams = args.families.split(",")
+    unknown = [f for f in fams if f not in FAMILIES]
+    if unknown:
+        ap.error(f"--families: unknown {unknown}; expected some of {list(FAMILIES)}")
+    torch.set_num_threads(args.threads)
+    root = Path(args.out)
+    rows = []
+    for fam in fams:
+        for s in (int(x) for x in args.seeds.split(",")):
+            for n_links in (2, 3):
+                seq = make_sequence(fam, n_links, s)
+                runs = []
+                if args.renderer in ("own", "both"):
+                    runs.append(("own", seq.frames, None))
+                if args.renderer in ("other", "both"):
+                    style = "soft_shadow_jpeg" if s % 2 == 0 else "grazing"
+                    frames, labels, _ = render(seq, np.random.default_rng(500 + s), STYLES[style])
+                    runs.append((style, frames, labels))
+                for tag, frames, labels in runs:
+                    name = f"{fam}_{n_links}_s{s}_{tag}"
+                    fd = root / name / "frames"
+                    if labels is None:
+                        write_synthetic_frames(seq, fd)
+                    else:
+                        fd.mkdir(parents=True, exist_ok=True)
+                        for t, f in enumerate(frames):
+                            cv2.imwrite(str(fd / f"{t:04d}.png"), f[..., ::-1])
+                    out = root / name / "result"
+                    res = run_sequence(open_frames(fd), out)
+                    row = result_row(name, seq, out, res, truth=labels)
+                    rows.append(row)
+                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    path = Path("experiments/out/motions.csv") if args.out == ap.get_default("out") else root / "motions.csv"
+    write_rows(rows, path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
