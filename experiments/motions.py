@@ -71,6 +71,7 @@ def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
 
     if family == "late":
         s = int(rng.integers(28, 36))
+    dur_0 = 0.0  # the first joint's duration ("together": every joint's)
     for j in range(n_joints):
         rest = T - 1 - s
         onset = s + (0 if j == 0 or family == "together" else int(rng.integers(0, int(0.3 * rest) + 1)))
