@@ -30,18 +30,15 @@ import math
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import result_row, write_rows  # noqa: E402
-from other_renderer import STYLES, render  # noqa: E402
+from decomposition import write_rows  # noqa: E402
+from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
 
 from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
 from torch_artseg.data.synthetic import _place, _random_scene, _segments_clear  # noqa: E402
-from torch_artseg.io import open_frames  # noqa: E402
-from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
 FAMILIES = ("swing", "drift", "wave", "together", "small", "fast", "late")
 T = 60
@@ -142,10 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", choices=("own", "other", "both"), default="both")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
-    fams = args.families.split(",")
-    unknown = [f for f in fams if f not in FAMILIES]
-    if unknown:
-        ap.error(f"--families: unknown {unknown}; expected some of {list(FAMILIES)}")
+    fams = choices(ap, "--families", args.families, FAMILIES)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
@@ -161,17 +155,7 @@ def main(argv=None) -> int:
                     frames, labels, _ = render(seq, np.random.default_rng(500 + s), STYLES[style])
                     runs.append((style, frames, labels))
                 for tag, frames, labels in runs:
-                    name = f"{fam}_{n_links}_s{s}_{tag}"
-                    fd = root / name / "frames"
-                    if labels is None:
-                        write_synthetic_frames(seq, fd)
-                    else:
-                        fd.mkdir(parents=True, exist_ok=True)
-                        for t, f in enumerate(frames):
-                            cv2.imwrite(str(fd / f"{t:04d}.png"), f[..., ::-1])
-                    out = root / name / "result"
-                    res = run_sequence(open_frames(fd), out)
-                    row = result_row(name, seq, out, res, truth=labels)
+                    row, _ = run_frames(f"{fam}_{n_links}_s{s}_{tag}", seq, frames, root, labels)
                     rows.append(row)
                     print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     path = Path("experiments/out/motions.csv") if args.out == ap.get_default("out") else root / "motions.csv"

@@ -31,7 +31,7 @@ from decomposition import _read_png_labels, label_accuracy, result_row, write_ro
 
 from torch_artseg.data import random_chain  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
-from torch_artseg.pipeline import run_sequence  # noqa: E402
+from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
 #: Render styles. elev: light elevation above the image plane; ambient / floor: the
 #: shading's ambient term and lower bound; shadow: cast-shadow offset (px) and blur;
@@ -175,6 +175,28 @@ def render(seq, rng: np.random.Generator, style: dict, occluder: dict | None = N
     return np.stack(frames), np.stack(labels), np.stack(occ_masks)
 
 
+def choices(ap: argparse.ArgumentParser, flag: str, value: str, known) -> list[str]:
+    """The comma-separated ``value`` of ``flag`` as a list, each one of ``known`` (else
+    ``ap.error``)."""
+    picked = value.split(",")
+    unknown = [v for v in picked if v not in known]
+    if unknown:
+        ap.error(f"{flag}: unknown {unknown}; expected some of {list(known)}")
+    return picked
+
+
+def run_frames(name: str, seq, frames: np.ndarray, root: Path, truth: np.ndarray | None) -> tuple[dict, Path]:
+    """Write ``frames`` (``(T, H, W, 3)`` uint8 RGB) as ``root/name/frames/NNNN.png``, run
+    the whole pipeline into ``root/name/result`` and measure it against ``seq``'s ground
+    truth (``truth``: the labels drawn with the frames, None: ``seq.labels``); returns the
+    metrics row and the results folder."""
+    fd = root / name / "frames"
+    write_synthetic_frames(frames, fd)
+    out = root / name / "result"
+    res = run_sequence(open_frames(fd), out)
+    return result_row(name, seq, out, res, truth=truth), out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="experiments/out/other_renderer")
@@ -187,10 +209,7 @@ def main(argv=None) -> int:
                          "the label accuracy on the occluded frames (visible object pixels) and the "
                          "fraction of occluder pixels labelled as a part")
     args = ap.parse_args(argv)
-    styles = args.styles.split(",")
-    unknown = [s for s in styles if s not in STYLES]
-    if unknown:
-        ap.error(f"--styles: unknown {unknown}; expected some of {list(STYLES)}")
+    styles = choices(ap, "--styles", args.styles, STYLES)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
     rows = []
@@ -204,13 +223,7 @@ def main(argv=None) -> int:
                     occluder_path(seq, np.random.default_rng(77000 + 1000 * si + 10 * s + n_links), args.occluder)
                 frames, labels, occ_mask = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], occ)
                 name = f"{st}_{n_links}_s{s}"
-                fd = root / name / "frames"
-                fd.mkdir(parents=True, exist_ok=True)
-                for t, f in enumerate(frames):
-                    cv2.imwrite(str(fd / f"{t:04d}.png"), f[..., ::-1])
-                out = root / name / "result"
-                res = run_sequence(open_frames(fd), out)
-                row = result_row(name, seq, out, res, truth=labels)
+                row, out = run_frames(name, seq, frames, root, labels)
                 if occ is not None:
                     pred = _read_png_labels(out / "labels", labels.shape[0])
                     on = occ_mask.reshape(len(occ_mask), -1).any(-1)
