@@ -64,6 +64,23 @@ def test_evaluate_split_needs_all_three():
     assert not evaluate_split(**{**base, "turning": 0.05}).split  # no kink (elastic)
 
 
+def test_a_misfit_far_beyond_the_baseline_stands_for_the_bend():
+    """A Z: two opposite bends fitted by one that cancels (0.15 rad, under bend_angle, no
+    rate), rms 3.0 px against a baseline of 0.22 on a part 10 px in half-width: criterion 2
+    holds by the misfit, and with the kink the part splits; not in an occluded frame, not
+    with misfit_error None, not under the bound 2 * 0.22 + 0.15 * 10 = 1.94 px, not without
+    the kink."""
+    th = SplitThresholds()
+    z = dict(rms=3.0, baseline=0.22, theta_history=[-0.15] * 4, half_width=10.0, turning=0.25, kink_y=20.0,
+             thresholds=th)
+    assert evaluate_split(**z).split and evaluate_split(**z).bending
+    assert not evaluate_split(**z, misfit_bend=False).split
+    assert not evaluate_split(**{**z, "thresholds": SplitThresholds(misfit_error=None)}).split
+    assert not evaluate_split(**{**z, "rms": 1.9}).split
+    assert evaluate_split(**{**z, "rms": 2.0}).split
+    assert not evaluate_split(**{**z, "turning": 0.1}).split
+
+
 def test_turning_rejects_bad_input():
     with pytest.raises(ValueError):
         contour_turning(torch.zeros(5, 2, dtype=torch.float64), 1.0)

@@ -780,3 +780,30 @@ def test_a_part_whose_shape_falls_behind_keeps_its_contour(misfit, monkeypatch):
         assert min(acc) > 0.9 and far < 40.0
     else:
         assert min(acc) < 0.5
+
+
+@pytest.mark.parametrize("misfit", [0.15, None])
+def test_a_chain_bending_into_a_z_splits(misfit):
+    """A 3-link chain whose joints bend by -22 and +23 degrees: one part fits the Z with a
+    bend that cancels, under criterion 2's bend_angle, however badly it fits. With
+    SplitThresholds.misfit_error its error of fit stands for the bend, and the chain gets
+    its three parts and two joints; without it, it stays one part."""
+    from torch_artseg.segmentation.criteria import SplitThresholds
+
+    t = np.arange(50.0)
+    u = np.clip((t - 10) / 25, 0, 1)
+    u = u * u * (3 - 2 * u)
+    q = np.stack([np.radians(-22) * u, np.radians(23) * u], -1)
+    seq = render_chain(lengths=[75.0, 80.0, 70.0], radii=[11.0, 10.0, 10.0], joint_angles=q,
+                       base_xy=(40.0, 100.0), base_angle=0.1, seed=4)
+    seg = Segmenter()
+    tr = ArticulatedTracker(options=TrackerOptions(thresholds=SplitThresholds(misfit_error=misfit)))
+    for k in range(50):
+        s = seg.segment(seq.frames[k])
+        st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+    if misfit is None:
+        assert len(tr.parts) == 1
+    else:
+        assert len(tr.parts) == 3 and len(st.joints) == 2
+        err = [float(np.linalg.norm(x.numpy() - seq.joints[49], axis=-1).min()) for _, x in st.joints]
+        assert max(err) < 2.0

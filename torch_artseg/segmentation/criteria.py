@@ -47,6 +47,12 @@ class SplitThresholds:
     noisy or ragged outline, which turned a straight edge by 6-10 degrees over one
     half-width (about the 9-degree floor, so that any change to an elastic rod's silhouette
     could split it), averages out over two.
+    misfit_error / misfit_ratio: criterion 2 also holds when the error of fit is far beyond
+    the baseline, ``rms > misfit_ratio * baseline + misfit_error * half_width`` (default
+    2 and 0.15; None: never): a part over two bends of opposite signs (a Z) fits them with
+    one bend that cancels (a net 8.6 degrees for bends of -22 and +23 degrees, under
+    bend_angle, with an rms 14 times its baseline), and a bend that ended before the part
+    could split has no rate. Criteria 1 and 3 still hold as usual.
     """
 
     error_ratio: float = 1.1
@@ -59,6 +65,8 @@ class SplitThresholds:
     kink_fraction: float = 0.5
     tip_margin: float = 1.5
     kink_window_wide: float | None = 2.0
+    misfit_error: float | None = 0.15
+    misfit_ratio: float = 2.0
 
 
 class CriteriaReport(NamedTuple):
@@ -184,7 +192,8 @@ def kink_threshold(theta: float, thresholds: SplitThresholds = SplitThresholds()
 
 
 def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,
-                   turning: float, kink_y: float, thresholds: SplitThresholds = SplitThresholds()) -> CriteriaReport:
+                   turning: float, kink_y: float, thresholds: SplitThresholds = SplitThresholds(),
+                   misfit_bend: bool = True) -> CriteriaReport:
     """Combine the three criteria for one part (see the module docstring).
 
     Args:
@@ -192,6 +201,9 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
         theta_history: bending angles of the part's recent frames, oldest first (radians);
             the last one is now.
         half_width: ``a0 a1`` of the part; turning, kink_y: from :func:`kink_strength`.
+        misfit_bend: whether a misfit far beyond the baseline (``thresholds.misfit_error``)
+            may stand for criterion 2 (default True; the tracker passes False in frames known
+            to be occluded, whose contour the occluder cuts).
 
     Returns:
         :class:`CriteriaReport`.
@@ -202,6 +214,8 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
     hist = list(theta_history)[-(th.rate_window + 1):]
     rate = (abs(hist[-1] - hist[0]) / (len(hist) - 1)) if len(hist) >= 2 else 0.0
     bend = abs(theta) >= th.bend_angle and rate >= th.bend_rate
+    if not bend and misfit_bend and th.misfit_error is not None:
+        bend = rms > th.misfit_ratio * baseline + th.misfit_error * half_width
     kink = turning >= kink_threshold(theta, th)
     return CriteriaReport(bool(err), bool(bend), bool(kink), bool(err and bend and kink), float(rms),
                           float(baseline), theta, float(rate), float(turning), float(kink_y))

@@ -795,7 +795,8 @@ class ArticulatedTracker:
         # re-acquisition runs in occluded frames too: what the occluder leaves of a link is
         # often all there is to turn its part back onto before the occluder has passed
         moved = match is not None and self._reacquire(points, weights, match)
-        split = self._monitor(points, model, weights, t, match) if allow_split and not moved else None
+        split = self._monitor(points, model, weights, t, match, occluded=bool(occluded)) \
+            if allow_split and not moved else None
         if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
             ids = [p.id for p in self.parts]
@@ -968,7 +969,8 @@ class ArticulatedTracker:
             part.params = new
 
     # ------------------------------------------------------------------ monitor / split
-    def _monitor(self, points: Tensor, model: PartModel, weights: Tensor, t: int, match) -> SplitEvent | None:
+    def _monitor(self, points: Tensor, model: PartModel, weights: Tensor, t: int, match, *,
+                 occluded: bool = False) -> SplitEvent | None:
         o = self.options
         if len(self.parts) + 1 > o.max_parts:
             return None
@@ -1006,7 +1008,7 @@ class ArticulatedTracker:
                     rms = max(rms, float(corr.sq_dist[i][near].mean().sqrt()))
             rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
-                                 thresholds=o.thresholds)
+                                 thresholds=o.thresholds, misfit_bend=not occluded)
             part.report = rep
             persistent = self._kink_persists(part, prof, my, rep, hw)
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
