@@ -38,20 +38,11 @@ from decomposition import write_rows  # noqa: E402
 from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
 
 from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
-from torch_artseg.data.synthetic import _place, _random_scene, _segments_clear  # noqa: E402
+from torch_artseg.data.synthetic import _place, _ramp, _random_scene, _segments_clear  # noqa: E402
 
 FAMILIES = ("swing", "drift", "wave", "together", "small", "fast", "late")
 T = 60
 MARGIN = 10.0
-
-
-def _smooth(u: np.ndarray) -> np.ndarray:
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3 - 2 * u)
-
-
-def _ramp(onset: float, duration: float) -> np.ndarray:
-    return _smooth((np.arange(T) - onset) / max(duration, 1.0))
 
 
 def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
@@ -89,11 +80,11 @@ def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
             a = sign() * math.radians(rng.uniform(50.0, 85.0))
             up = rng.uniform(0.3, 0.45) * (T - 1 - onset)
             back = rng.uniform(0.4, 0.6)
-            q[:, j] = a * (_ramp(onset, up) - (1 - back) * _ramp(onset + up, 0.9 * (T - 1 - onset - up)))
+            q[:, j] = a * (_ramp(T, onset, up) - (1 - back) * _ramp(T, onset + up, 0.9 * (T - 1 - onset - up)))
         else:
-            q[:, j] = a * _ramp(onset, dur)
+            q[:, j] = a * _ramp(T, onset, dur)
     q[:s] = 0.0
-    whole = _smooth(np.arange(T) / (T - 1))
+    whole = _ramp(T, 0, T - 1)
     if family == "swing":
         rot = rng.choice([-1.0, 1.0]) * math.radians(rng.uniform(30.0, 70.0)) * whole
     elif family == "drift":

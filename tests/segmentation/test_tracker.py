@@ -9,6 +9,7 @@ import torch
 from torch_artseg.data import elastic_rod, render_chain, robot_arm_2link
 from torch_artseg.io import Segmenter, extract_contour
 from torch_artseg.geometry.rotations import angle_to_matrix
+from torch_artseg.segmentation.criteria import SplitThresholds
 from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions, _rotation_spread
 
 
@@ -788,8 +789,6 @@ def test_a_chain_bending_into_a_z_splits(misfit):
     bend that cancels, under criterion 2's bend_angle, however badly it fits. With
     SplitThresholds.misfit_error its error of fit stands for the bend, and the chain gets
     its three parts and two joints; without it, it stays one part."""
-    from torch_artseg.segmentation.criteria import SplitThresholds
-
     t = np.arange(50.0)
     u = np.clip((t - 10) / 25, 0, 1)
     u = u * u * (3 - 2 * u)
