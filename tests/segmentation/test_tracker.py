@@ -806,3 +806,31 @@ def test_a_chain_bending_into_a_z_splits(misfit):
         assert len(tr.parts) == 3 and len(st.joints) == 2
         err = [float(np.linalg.norm(x.numpy() - seq.joints[49], axis=-1).min()) for _, x in st.joints]
         assert max(err) < 2.0
+
+
+def test_fit_rtol_is_the_fits_tolerance(monkeypatch):
+    """The tracker's fits use ``fit_rtol`` as their convergence tolerance: a looser one
+    stops them in fewer steps (the first frames of an arm)."""
+    from torch_artseg.segmentation import tracker as T
+
+    seq = robot_arm_2link(seed=0, frames=6)
+    seg = Segmenter()
+    contours = [torch.from_numpy(extract_contour(seg.segment(seq.frames[t]).mask, spacing=1.5)) for t in range(6)]
+    steps = {}
+    orig = T.fit_model
+
+    def spy(*a, **k):
+        res = orig(*a, **k)
+        rtol = k["options"].rtol
+        steps[rtol] = steps.get(rtol, 0) + int(res.iterations.max())
+        return res
+
+    monkeypatch.setattr(T, "fit_model", spy)
+    for rtol in (1e-5, 1e-2):
+        tr = ArticulatedTracker(options=TrackerOptions(fit_rtol=rtol))
+        for pts in contours:
+            tr.step(pts)
+    assert set(steps) == {1e-5, 1e-2}
+    assert steps[1e-2] < steps[1e-5]
+    with pytest.raises(ValueError, match="fit_rtol"):
+        TrackerOptions(fit_rtol=-1.0)

@@ -71,7 +71,13 @@ class TrackerOptions:
     baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
     baseline error (:meth:`Part.baseline`). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
-    Euler steps per round. n_samples: model samples per part. fuzzifier: of the weights.
+    Euler steps per round (at most: a fit whose every part has converged stops earlier).
+    fit_rtol: the fit's convergence tolerance (the optimizer's ``rtol``, relative to the
+    energy; default 1e-5). Looser is faster and less accurate on fast motions: 1e-3 ran
+    arm_s0 11 % faster (3.1 instead of 4.5 steps a frame) but lost a part or a joint on 2
+    of the 56 runs of ``experiments/motions.py`` (seeds 0-1, both bending in 6-10 frames);
+    1e-4, 6 % faster, lost a part on 2 of its 16 fast-bend runs (seeds 0-3, session 22).
+    n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
     shape_frames / section_frames / section_guard: a part born of a split adapts its whole
     shape (half-width, half-length, squareness, tapering) during its first shape_frames
@@ -205,6 +211,7 @@ class TrackerOptions:
     max_parts: int = 6
     rounds: int = 1
     iterations: int = 5
+    fit_rtol: float = 1e-5
     n_samples: int = 96
     fuzzifier: float = 2.0
     overlap: float = 0.5
@@ -273,6 +280,9 @@ class TrackerOptions:
         if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
                                   and math.isfinite(v) and v >= 0):
             raise ValueError(f"joint_still_motion: expected None or a finite number >= 0 (radians), got {v!r}")
+        v = self.fit_rtol
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"fit_rtol: expected a finite number >= 0, got {v!r}")
 
 
 @dataclass
@@ -569,7 +579,7 @@ class ArticulatedTracker:
         model.set_zone_margin(self._zone_margins(ids, init))
         if u_s is None:
             u_s = contour_u_even(init.shape, o.n_samples)
-        fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=1e-5, robust="cauchy",
+        fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=o.fit_rtol, robust="cauchy",
                            robust_scale=o.robust_scale)
         weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
         # a new part's shape may adapt during its first frames, then is held (rigid parts): its
