@@ -73,10 +73,11 @@ class TrackerOptions:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round (at most: a fit whose every part has converged stops earlier).
     fit_rtol: the fit's convergence tolerance (the optimizer's ``rtol``, relative to the
-    energy; default 1e-5). Looser is faster and less accurate on fast motions: 1e-3 ran
-    arm_s0 11 % faster (3.1 instead of 4.5 steps a frame) but lost a part or a joint on 2
-    of the 56 runs of ``experiments/motions.py`` (seeds 0-1, both bending in 6-10 frames);
-    1e-4, 6 % faster, lost a part on 2 of its 16 fast-bend runs (seeds 0-3, session 22).
+    energy; default 1e-5). Looser takes fewer steps and is less accurate on fast motions:
+    1e-3 took 3.1 instead of 4.5 steps a frame on arm_s0 (14.5 instead of 13.1 frames/s in
+    one run each) but lost a part or a joint on 2 of the 56 runs of
+    ``experiments/motions.py`` (seeds 0-1, both bending in 6-10 frames); 1e-4 (3.9 steps)
+    lost a part on 2 of its 16 fast-bend runs (seeds 0-3, session 22).
     n_samples: model samples per part. fuzzifier: of the weights.
     overlap: how far (in half-widths) each new part extends past the kink.
     shape_frames / section_frames / section_guard: a part born of a split adapts its whole
