@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from torch_artseg.data import elastic_rod, render_chain, robot_arm_2link
+from torch_artseg.data.synthetic import _ramp
 from torch_artseg.io import Segmenter, extract_contour
 from torch_artseg.geometry.rotations import angle_to_matrix
 from torch_artseg.segmentation.criteria import SplitThresholds
@@ -690,13 +691,20 @@ def _bend_then_hold(frames, *, stop):
                         base_xy=(70.0, 150.0), base_angle=-0.4, seed=5)
 
 
-def _still_run(seq, frames, **options):
+def _track(seq, frames, **options):
+    """The tracker (with ``options``) run on the sub-pixel outlines of ``frames`` frames:
+    ``(tracker, states)``."""
     seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(**options))
-    errs = []
+    states = []
     for t in range(frames):
         s = seg.segment(seq.frames[t])
-        st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
-        errs += [float(np.linalg.norm(x.numpy() - seq.joints[t, 0])) for _, x in st.joints]
+        states.append(tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5))))
+    return tr, states
+
+
+def _still_run(seq, frames, **options):
+    tr, states = _track(seq, frames, **options)
+    errs = [float(np.linalg.norm(x.numpy() - seq.joints[st.frame, 0])) for st in states for _, x in st.joints]
     return tr, errs
 
 
@@ -789,17 +797,12 @@ def test_a_chain_bending_into_a_z_splits(misfit):
     bend that cancels, under criterion 2's bend_angle, however badly it fits. With
     SplitThresholds.misfit_error its error of fit stands for the bend, and the chain gets
     its three parts and two joints; without it, it stays one part."""
-    t = np.arange(50.0)
-    u = np.clip((t - 10) / 25, 0, 1)
-    u = u * u * (3 - 2 * u)
+    u = _ramp(50, 10, 25)
     q = np.stack([np.radians(-22) * u, np.radians(23) * u], -1)
     seq = render_chain(lengths=[75.0, 80.0, 70.0], radii=[11.0, 10.0, 10.0], joint_angles=q,
                        base_xy=(40.0, 100.0), base_angle=0.1, seed=4)
-    seg = Segmenter()
-    tr = ArticulatedTracker(options=TrackerOptions(thresholds=SplitThresholds(misfit_error=misfit)))
-    for k in range(50):
-        s = seg.segment(seq.frames[k])
-        st = tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+    tr, states = _track(seq, 50, thresholds=SplitThresholds(misfit_error=misfit))
+    st = states[-1]
     if misfit is None:
         assert len(tr.parts) == 1
     else:

@@ -262,14 +262,15 @@ class TrackerOptions:
         g = self.section_guard
         if g is not None and not (isinstance(g, (int, float)) and not isinstance(g, bool) and g > 1):
             raise ValueError(f"section_guard: expected None or a number > 1, got {g!r}")
-        for name in ("bending_stiffness", "child_bending_stiffness"):
+        for name in ("bending_stiffness", "child_bending_stiffness", "fit_rtol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-        v = self.joint_zone_margin
-        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                  and math.isfinite(v) and v >= 0):
-            raise ValueError(f"joint_zone_margin: expected None or a finite number >= 0, got {v!r}")
+        for name in ("joint_zone_margin", "joint_still_motion"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                      and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected None or a finite number >= 0, got {v!r}")
         v = self.joint_still_frames
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
             raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
@@ -277,13 +278,6 @@ class TrackerOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
-        v = self.joint_still_motion
-        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                  and math.isfinite(v) and v >= 0):
-            raise ValueError(f"joint_still_motion: expected None or a finite number >= 0 (radians), got {v!r}")
-        v = self.fit_rtol
-        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
-            raise ValueError(f"fit_rtol: expected a finite number >= 0, got {v!r}")
 
 
 @dataclass
