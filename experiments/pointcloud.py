@@ -23,6 +23,9 @@ FOLDER`` does) and measures against the ground truth:
 
 Writes ``experiments/out/pointcloud.csv`` (and the runs under
 ``experiments/out/pointcloud/``) and prints a table. ``--quick`` runs one seed of each.
+``--seeds`` picks the seeds (default 0-3, those used while developing; 4-7 were held
+out): a 3-link and a 2-link chain for each, a rod for the first two; other seeds write
+``pointcloud_s4_5_6_7.csv`` etc.
 ``--view`` samples one-sided (view-dependent) scans instead of whole surfaces.
 """
 
@@ -92,11 +95,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--view", action="store_true", help="one-sided (view-dependent) scans")
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--points", type=int, default=2000)
+    ap.add_argument("--seeds", default="0,1,2,3",
+                    help="comma-separated seeds (default 0-3, the development seeds; 4-7 were held out)")
     args = ap.parse_args(argv)
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    except ValueError:
+        ap.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
     torch.set_num_threads(1)
-    seeds = [0] if args.quick else [0, 1, 2, 3]
+    if args.quick:
+        seeds = seeds[:1]
     view = (0.3, -0.2, 1.0) if args.view else None
     tag = "pointcloud_view" if args.view else "pointcloud"
+    if args.seeds != "0,1,2,3":
+        tag += "_s" + "_".join(str(s) for s in seeds)
     root = OUT / tag
     root.mkdir(parents=True, exist_ok=True)
     kw = dict(frames=args.frames, n_points=args.points, noise=0.01, view=view)
@@ -104,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in seeds:
         jobs.append((f"chain3_s{s}", chain_3link_cloud(seed=s, **kw)))
         jobs.append((f"chain2_s{s}", chain_2link_cloud(seed=100 + s, **kw)))
-        if s < 2 or args.quick:
+        if s in seeds[:2]:
             jobs.append((f"rod_s{s}", elastic_rod_cloud(seed=200 + s, **kw)))
     rows = []
     for name, seq in jobs:

@@ -27,9 +27,12 @@ from torch_artseg.segmentation.tracker3d import (
     fit_cylinder,
     section_coverage,
     kink_analysis,
+    axis_joint_update,
     solve_axis_joint,
     zone_frame,
 )
+from torch_artseg.segmentation.tracker3d import _axis_prior_weights
+from torch_artseg.tracking import GaussianState
 
 FAST = Tracker3DOptions(max_points=1000)
 
@@ -238,6 +241,37 @@ def test_solve_axis_joint_recovers_a_hinge_and_pins_it_to_the_axes():
     assert err_axis < err_plain
     with pytest.raises(ValueError, match=">= 0"):
         solve_axis_joint(R0, c0, R1, c1, prior=prior, ridge=-1.0)
+
+
+def test_axis_joint_update_is_the_recursive_batch_solve():
+    """Updating the batch solution of the first frames with the later ones, one at a time,
+    gives the batch solution of all frames (priors included); frames that slide along
+    their axes keep it there, where a filter of eq. 8 alone drifts off the axes."""
+    R0, c0, R1, c1, p0, p1 = _hinge_motion(T=30)
+    slide = 0.03 * torch.sin(torch.linspace(0, 3, R0.shape[0], dtype=torch.float64))
+    c1 = c1 + slide.unsqueeze(-1) * R1[:, :, 1]
+    prior = (torch.tensor([0.0, 0.4, 0.0], dtype=torch.float64), torch.tensor([0.0, -0.3, 0.0], dtype=torch.float64))
+    noise, T0 = 0.05, 8
+    first = solve_axis_joint(R0[:T0], c0[:T0], R1[:T0], c1[:T0], prior=prior)
+    A = torch.cat([R0[:T0], -R1[:T0]], -1).reshape(-1, 6)
+    lam = _axis_prior_weights(1e-3, 0.1, dtype=A.dtype)
+    P = noise ** 2 * torch.linalg.inv(A.T @ A + T0 * torch.diag(lam))
+    state = GaussianState(torch.cat([first.p0, first.p1]), P)
+    plain = state
+    for t in range(T0, R0.shape[0]):
+        state = axis_joint_update(state, R0[t], c0[t], R1[t], c1[t], prior=prior, noise=noise)
+        plain = axis_joint_update(plain, R0[t], c0[t], R1[t], c1[t], prior=prior, noise=noise, ridge=0.0,
+                                  axis_weight=0.0)
+    full = solve_axis_joint(R0, c0, R1, c1, prior=prior)
+    torch.testing.assert_close(state.x, torch.cat([full.p0, full.p1]), atol=1e-9, rtol=0)
+    off_axis = lambda x: float(x[[0, 2, 3, 5]].norm())  # noqa: E731
+    assert off_axis(state.x) < 0.75 * off_axis(plain.x)
+    with pytest.raises(ValueError, match="noise"):
+        axis_joint_update(state, R0[0], c0[0], R1[0], c1[0], prior=prior, noise=0.0)
+    with pytest.raises(ValueError, match="process_noise"):
+        axis_joint_update(state, R0[0], c0[0], R1[0], c1[0], prior=prior, noise=0.1, process_noise=-1.0)
+    with pytest.raises(ValueError, match="R0"):
+        axis_joint_update(state, R0[:2], c0[0], R1[0], c1[0], prior=prior, noise=0.1)
 
 
 def test_step_rejects_bad_points_and_options():

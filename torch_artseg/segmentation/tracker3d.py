@@ -32,8 +32,9 @@ The 3D counterpart of :mod:`torch_artseg.segmentation.tracker`, one frame at a t
    joint lies on both parts' axes, which also pins the position along a hinge axis that
    the motion leaves undetermined), declared *established* once the relative rotation
    exceeds a threshold and the estimate is consistent, then refined frame by frame by a
-   Kalman filter; when one of its parts is split in turn, the joint is re-estimated from
-   the frames that follow.
+   Kalman filter (:func:`axis_joint_update`, the recursive form of the same least squares,
+   priors included); when one of its parts is split in turn, the joint is re-estimated
+   from the frames that follow.
 
 The kink criterion
 ------------------
@@ -93,6 +94,7 @@ __all__ = [
     "Joint3D",
     "FrameState3D",
     "ArticulatedTracker3D",
+    "axis_joint_update",
     "axis_points",
     "axis_coordinates",
     "centreline_profile",
@@ -740,8 +742,7 @@ def solve_axis_joint(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *, prior: t
     T = R0.shape[0]
     A = torch.cat([R0, -R1], -1).reshape(T * 3, 6) / math.sqrt(T)
     b = (c1 - c0).reshape(T * 3) / math.sqrt(T)
-    lam = torch.full((6,), ridge + axis_weight, dtype=A.dtype, device=A.device)
-    lam[1] = lam[4] = ridge
+    lam = _axis_prior_weights(ridge, axis_weight, dtype=A.dtype, device=A.device)
     q = torch.cat([prior[0], prior[1]])
     x = torch.linalg.solve(A.T @ A + torch.diag(lam), A.T @ b + lam * q)
     p0, p1 = x[:3], x[3:]
@@ -752,6 +753,63 @@ def solve_axis_joint(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *, prior: t
         sv = torch.linalg.svdvals(A)
         cond = sv[-1] / sv[0].clamp_min(torch.finfo(A.dtype).tiny)
     return JointSolution(p0, p1, 0.5 * (x0 + x1), gap, cond)
+
+
+def _axis_prior_weights(ridge: float, axis_weight: float, **kw) -> Tensor:
+    """``(6,)`` prior weights of :func:`solve_axis_joint` per coordinate of ``(p0, p1)``:
+    ``ridge`` along the parts' major axes (model ``y``), ``ridge + axis_weight`` across."""
+    lam = torch.full((6,), ridge + axis_weight, **kw)
+    lam[1] = lam[4] = ridge
+    return lam
+
+
+def axis_joint_update(state: GaussianState, R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *,
+                      prior: tuple[Tensor, Tensor], noise: float, ridge: float = 1e-3, axis_weight: float = 0.1,
+                      process_noise: float = 0.0) -> GaussianState:
+    """One Kalman update of a joint ``x = (p0, p1)`` with one frame: the recursive form of
+    :func:`solve_axis_joint`.
+
+    The measurement is seed eq. 8 in this frame, ``R0 p0 - R1 p1 = c1 - c0`` (variance
+    ``noise**2`` per coordinate), together with the priors of :func:`solve_axis_joint` as a
+    pseudo-measurement ``x = q`` of variance ``noise**2 / lam_i`` (``lam`` = ``ridge`` along
+    the parts' axes, ``ridge + axis_weight`` across): with ``process_noise = 0``, updating
+    a state that holds the batch solution of frames ``1..T`` (its covariance ``noise**2 (A^T
+    A + T diag(lam))^-1``) with frames ``T+1..T'`` gives the batch solution of frames
+    ``1..T'``. Without the pseudo-measurement the estimate would drift, along the hinge
+    axis that eq. 8 leaves undetermined, wherever the parts' frames carry a bias (e.g. the
+    data of a one-sided scan pull them towards the camera).
+
+    Args:
+        state: ``GaussianState(x (6,), P (6, 6))``.
+        R0, R1: ``(3, 3)`` rotations (model frame -> world) of the two parts' frames.
+        c0, c1: ``(3,)`` their origins (world).
+        prior: ``(q0, q1)``, each ``(3,)``, in each part's frame.
+        noise: measurement standard deviation (world units, > 0).
+        ridge, axis_weight: the prior weights (>= 0) of :func:`solve_axis_joint`.
+        process_noise: standard deviation (per coordinate, per frame) of a random walk of
+            ``x`` added to ``P`` before the update (default 0).
+
+    Returns:
+        The updated :class:`~torch_artseg.tracking.ekf.GaussianState`.
+    """
+    if not noise > 0:
+        raise ValueError(f"noise: expected > 0, got {noise}")
+    if not (ridge >= 0 and axis_weight >= 0 and process_noise >= 0):
+        raise ValueError(f"ridge, axis_weight, process_noise: expected values >= 0, got {ridge}, {axis_weight}, "
+                         f"{process_noise}")
+    check_shape(R0, (3, 3), "R0")
+    check_shape(R1, (3, 3), "R1")
+    check_shape(c0, (3,), "c0")
+    check_shape(c1, (3,), "c1")
+    kw = dict(dtype=c0.dtype, device=c0.device)
+    lam = _axis_prior_weights(ridge, axis_weight, **kw)
+    has = lam > 0
+    eye = torch.eye(6, **kw)
+    H = torch.cat([torch.cat([R0, -R1], -1), eye[has]], 0)
+    z = torch.cat([c1 - c0, torch.cat([prior[0], prior[1]])[has]])
+    var = torch.cat([torch.full((3,), noise ** 2, **kw), noise ** 2 / lam[has]])
+    P = state.P + eye * process_noise ** 2 if process_noise > 0 else state.P
+    return ekf_update(GaussianState(state.x, P), z, None, torch.diag(var), H=H).state
 
 
 # ----------------------------------------------------------------------------- state
@@ -1588,12 +1646,14 @@ class ArticulatedTracker3D:
                     sigma2 = (o.joint_noise * hw) ** 2
                     j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
                                             torch.eye(6, dtype=ca.dtype, device=ca.device) * sigma2 * 4)
-                H = torch.cat([Ra[0], -Rb[0]], -1)
-                z = cb[0] - ca[0]
-                Rm = torch.eye(3, dtype=z.dtype, device=z.device) * (o.joint_noise * hw) ** 2
-                Q = torch.eye(6, dtype=z.dtype, device=z.device) * (1e-3 * hw) ** 2
-                res = ekf_update(GaussianState(j.state.x, j.state.P + Q), z, None, Rm, H=H)
-                j.state = res.state
+                # eq. 8 in this frame and the batch solve's priors (the joint near both
+                # parts' axes): without those the estimate drifts off the axes, along the
+                # hinge axis that eq. 8 leaves free, wherever the parts' fitted frames are
+                # biased (one-sided scans pull them towards the camera)
+                prior = j.prior if j.prior is not None else (j.p_a, j.p_b)
+                j.state = axis_joint_update(j.state, Ra[0], ca[0], Rb[0], cb[0], prior=prior,
+                                            noise=o.joint_noise * hw, ridge=o.joint_ridge,
+                                            axis_weight=o.joint_axis_prior, process_noise=1e-3 * hw)
                 j.p_a, j.p_b = j.state.x[:3], j.state.x[3:]
                 if j.window_start is not None:
                     self._reestimate(j, hw)
@@ -1629,9 +1689,8 @@ class ArticulatedTracker3D:
         T = R0.shape[0]
         A = torch.cat([R0, -R1], -1).reshape(-1, 6)
         sigma2 = max(j.residual, o.joint_noise * hw) ** 2
-        lam = torch.full((6,), o.joint_ridge + o.joint_axis_prior, dtype=A.dtype, device=A.device)
-        lam[1] = lam[4] = o.joint_ridge
-        info = A.T @ A + T * torch.diag(lam)
+        info = A.T @ A + T * torch.diag(_axis_prior_weights(o.joint_ridge, o.joint_axis_prior, dtype=A.dtype,
+                                                            device=A.device))
         P = sigma2 * torch.linalg.inv(info)
         j.state = GaussianState(torch.cat([sol.p0, sol.p1]), 0.5 * (P + P.T))
         return True
