@@ -417,3 +417,21 @@ def test_one_sided_scan_of_a_rod_does_not_split():
     tr, _ = _run(seq)
     assert tr.one_sided is True
     assert len(tr.parts) == 1 and not tr.splits
+
+
+def test_a_kink_at_a_known_joint_does_not_split_again():
+    # a one-sided 3-link scan whose middle-and-base part sees, at frame 17, the corner of
+    # the joint it already has (its data reach past that joint): without the clearance
+    # (joint_clearance=0) it splits there and ends with 4 parts, 3 splits by frame 20
+    seq = chain_3link_cloud(frames=40, seed=7, n_points=2000, view=(0.3, -0.2, 1.0))
+    tr = ArticulatedTracker3D()
+    for t in range(21):
+        tr.step(torch.from_numpy(seq.points[t]))
+    assert len(tr.parts) == 3 and len(tr.splits) == 2
+    # the splits come at the two true joints: each joint (established or still at its
+    # split's kink) within a radius of one
+    hw = float(seq.radii.max())
+    assert [s.frame for s in tr.splits] == [14, 19]
+    for j in tr.joints:
+        x = tr.joint_position(j).numpy()
+        assert np.linalg.norm(seq.joints[20] - x, axis=1).min() < hw

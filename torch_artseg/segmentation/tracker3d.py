@@ -232,7 +232,11 @@ class KinkOptions:
     window shrinks, down to ``min_window``); long_gap: the same for the long span
     (clipped to the data); tip_margin: slices within this distance of the data's ends
     are dropped (the caps bias their centres); joint_margin: data this close to a known
-    joint of the part are ignored (its corner is not a new kink); min_angle: least
+    joint of the part are ignored (its corner is not a new kink); joint_clearance: a kink
+    this close to a known joint of the part is that joint's corner, not a new one, and
+    does not split the part (its data may reach past the joint, beyond the hole that
+    ``joint_margin`` cuts, and the turning is measured over ``gap + min_window`` on either
+    side); min_angle: least
     short-span turning of a kink; short_smooth / long_smooth: the short- and long-span
     turning profiles are averaged over this distance on either side of each slice (a
     kink's short turning is flat over ``2 gap``, its long turning over ``2 long_gap``, so
@@ -249,6 +253,7 @@ class KinkOptions:
     long_gap: float = 3.0
     tip_margin: float = 1.0
     joint_margin: float = 1.0
+    joint_clearance: float = 2.5
     min_angle: float = math.radians(12.0)
     max_span_ratio: float = 0.75
     short_smooth: float = 0.5
@@ -1473,6 +1478,11 @@ class ArticulatedTracker3D:
                 keep = keep & ((points - self._joint_point(j, part.id)).norm(dim=-1) >= reach)
         return points[keep]
 
+    def _near_joint(self, part: Part3D, point: Tensor, reach: float) -> bool:
+        """Whether ``point (3,)`` lies within ``reach`` of one of the part's joints."""
+        return any(float((self._joint_point(j, part.id) - point).norm()) < reach
+                   for j in self.joints if part.id in (j.a, j.b))
+
     def _monitor(self, points: Tensor, weights: Tensor, t: int) -> SplitEvent | None:
         o = self.options
         best = None
@@ -1490,6 +1500,8 @@ class ArticulatedTracker3D:
             if len(self.parts) + 1 > o.max_parts:
                 continue
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
+                continue
+            if rep.split and self._near_joint(part, ka.point, o.kink.joint_clearance * hw):
                 continue
             if rep.split and (best is None or ka.turning > best[1].turning):
                 best = (i, ka)
