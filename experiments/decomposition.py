@@ -23,7 +23,10 @@ a shape family the tracker was not developed on (``experiments/out/decomposition
 ``--widths`` runs 3-link chains whose links differ strongly in width (thin next to wide,
 ``experiments/out/decomposition_widths.csv``);
 ``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels);
-``--noise S`` renders with sensor noise of S grey levels (default 4). Figures like the paper's Fig. 5 are the overlay images
+``--noise S`` renders with sensor noise of S grey levels (default 4). ``--border F`` crops each
+sequence so that its base link runs out of the image at F of its length
+(:func:`torch_artseg.data.cut_at_base`, e.g. an arm whose shoulder is out of view); with
+``--image-border keep`` the outline along the image border is fitted as the object's. Figures like the paper's Fig. 5 are the overlay images
 in each run's folder.
 """
 
@@ -40,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torch_artseg.data import box_arm, elastic_rod, finger_3link, random_chain, render_chain, robot_arm_2link
+from torch_artseg.data import box_arm, cut_at_base, elastic_rod, finger_3link, random_chain, render_chain, robot_arm_2link
 from torch_artseg.io import open_frames
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames
 
@@ -213,7 +216,15 @@ def main(argv=None) -> int:
                     help="render the chains this many times larger (rods are left out; the CSV stem gets _xK)")
     ap.add_argument("--noise", type=float, default=4.0,
                     help="sensor noise std in grey levels of 255 (default 4; the CSV stem gets _nS otherwise)")
+    ap.add_argument("--border", type=float, default=None, metavar="F",
+                    help="crop each sequence so that its base link runs out of the image at F of its length "
+                         "(torch_artseg.data.cut_at_base; the CSV stem gets _bF)")
+    ap.add_argument("--image-border", choices=("cut", "keep"), default="cut",
+                    help="run_sequence(image_border=...): the outline along the image border exerts no force "
+                         "on parts of known length (cut, default) or is fitted as outline (keep; stem gets _keep)")
     args = ap.parse_args(argv)
+    if args.border is not None and not 0 < args.border < 1:
+        ap.error("--border: expected a fraction in (0, 1)")
     if not args.noise >= 0:
         ap.error("--noise: expected a std >= 0")
     if not args.scale > 0:
@@ -229,10 +240,12 @@ def main(argv=None) -> int:
             if name.startswith("rod"):
                 continue
             seq = scaled(seq, args.scale)
+        if args.border is not None:
+            seq = cut_at_base(seq, args.border)
         run_dir = root / name
         frames_dir = run_dir / "frames"
         write_synthetic_frames(seq, frames_dir)
-        res = run_sequence(open_frames(frames_dir), run_dir / "result")
+        res = run_sequence(open_frames(frames_dir), run_dir / "result", image_border=args.image_border)
         row = result_row(name, seq, run_dir / "result", res)
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
@@ -242,6 +255,10 @@ def main(argv=None) -> int:
         stem += f"_x{args.scale:g}"
     if args.noise != 4.0:
         stem += f"_n{args.noise:g}"
+    if args.border is not None:
+        stem += f"_b{args.border:g}"
+    if args.image_border != "cut":
+        stem += f"_{args.image_border}"
     path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0

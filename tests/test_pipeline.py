@@ -249,6 +249,8 @@ def test_bad_arguments(seq, tmp_path):
         run_sequence(seq.frames[:0], tmp_path / "e")
     with pytest.raises(ValueError, match="reader"):
         run_sequence(seq.frames[:2], tmp_path / "f", reader="pool")
+    with pytest.raises(ValueError, match="image_border"):
+        run_sequence(seq.frames[:2], tmp_path / "g", image_border="drop")
 
 
 def test_auto_spacing():
@@ -334,7 +336,7 @@ class _ScriptedTracker:
         return PartParams(Pose(t(c), t(ang)), Shape(torch.ones_like(half), t(rad), half, None, torch.full_like(half, 0.3)),
                           GlobalDeformation(torch.zeros_like(half), torch.zeros_like(half), -half / 3, half / 3), None)
 
-    def step(self, points, *, allow_split=True, occluded=None):
+    def step(self, points, *, allow_split=True, occluded=None, border=None):
         from torch_artseg.segmentation.tracker import FrameState
 
         torch = self.torch
@@ -408,7 +410,7 @@ def test_tracker_failure_is_an_internal_error(seq, tmp_path, monkeypatch):
     import torch_artseg.pipeline as pipeline
 
     class Failing(_ScriptedTracker):
-        def step(self, points, *, allow_split=True, occluded=None):
+        def step(self, points, *, allow_split=True, occluded=None, border=None):
             if self.frame == 0:
                 raise ValueError("diverged")
             return super().step(points)

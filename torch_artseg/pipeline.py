@@ -51,6 +51,7 @@ from .io import (
     draw_overlay,
     extract_contour,
     points_away_from,
+    points_inside_image,
     resample_contour,
     write_png,
 )
@@ -341,6 +342,7 @@ def run_sequence(
     device: torch.device | str | None = None,
     reader: str = "auto",
     overlap: OverlapOrder | bool = True,
+    image_border: str = "cut",
 ) -> RunSummary:
     """Run active part decomposition on a sequence and write the results folder.
 
@@ -387,6 +389,14 @@ def run_sequence(
             options) and keeps the nearest part's label until the shading shows it; False
             always labels the nearest part; an ``OverlapOrder`` is used (and updated) as
             given.
+        image_border: where the object runs out of the image its outline follows the
+            image border (the points within a pixel of the outermost pixel centres,
+            :func:`~torch_artseg.io.points_inside_image`). ``"cut"`` (default): those
+            points exert no force on the parts whose length is held (the tracker's
+            ``step(border=...)``): a link that leaves the picture keeps its known length
+            instead of being pushed back to where the picture ends. ``"keep"``: they are
+            the object's outline for every part. Frames whose silhouette does not touch
+            the border are the same either way.
 
     Returns:
         :class:`RunSummary`; ``summary`` is what ``DIR/summary.json`` holds: the keys of
@@ -418,6 +428,8 @@ def run_sequence(
     if on_frame is not None and not callable(on_frame):
         raise TypeError(f"on_frame: expected a callable(frame_index, state, contour, labels), "
                         f"got {type(on_frame).__name__}")
+    if image_border not in ("cut", "keep"):
+        raise ValueError(f"image_border: expected 'cut' or 'keep', got {image_border!r}")
     if reader not in ("auto", "process", "thread"):
         raise ValueError(f"reader: expected 'auto', 'process' or 'thread', got {reader!r}")
     use_process = reader != "thread" and process_reader_available()
@@ -523,6 +535,9 @@ def run_sequence(
                     cut = [q[points_away_from(q, occ.foreign)] for q in pieces]
                     if sum(len(q) for q in cut) >= MIN_CONTOUR_POINTS:
                         pts = np.concatenate(cut, 0)
+                border = None
+                if image_border == "cut" and len(pts) >= 3:
+                    border = ~points_inside_image(pts, image_size)
                 if len(pts) < MIN_CONTOUR_POINTS:
                     raise InputError(
                         f"the object in frame {label} is too small: its outline has {len(pts)} "
@@ -536,7 +551,7 @@ def run_sequence(
             # is an internal failure, not the user's, and is reported as such.
             try:
                 state = tracker.step(torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float64)),
-                                     occluded=merged)
+                                     occluded=merged, border=None if border is None else torch.from_numpy(border))
                 outlines = _outlines(state, outline_points)
                 caps = capsules(state.params, [p.id for p in state.parts], state.joints)
                 near = label_pixels(visible, caps, fill=masks is None and not merged)

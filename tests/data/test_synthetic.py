@@ -749,3 +749,29 @@ def test_box_bad_arguments_raise_clear_errors():
         box_arm(seed="abc")
     with pytest.raises(ValueError, match="could not fit"):
         box_arm(frames=4, image_size=(64, 48))
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # cut along x and along y
+def test_cut_at_base_puts_the_base_end_out_of_the_image(seed):
+    seq = syn.finger_3link(seed=seed, frames=12)
+    cut = syn.cut_at_base(seq, 0.3)
+    x0, x1, y0, y1 = cut.info["crop"]
+    W, H = cut.image_size
+    assert (W, H) == (x1 - x0, y1 - y0) and (W < seq.image_size[0] or H < seq.image_size[1])
+    np.testing.assert_array_equal(cut.frames, seq.frames[:, y0:y1, x0:x1])
+    np.testing.assert_array_equal(cut.labels, seq.labels[:, y0:y1, x0:x1])
+    np.testing.assert_allclose(cut.joints + [x0, y0], seq.joints)
+    np.testing.assert_allclose(cut.link_axes + [x0, y0], seq.link_axes)
+    base, first = cut.link_axes[:, 0], cut.link_axes[:, 1]
+    for t in range(cut.n_frames):
+        # the base end and 30 % of the base link lie outside, the first joint inside
+        for f in (0.0, 0.29):
+            x, y = base[t] + f * (first[t] - base[t])
+            assert not (-0.5 <= x < W - 0.5 and -0.5 <= y < H - 0.5)
+        x, y = first[t]
+        assert 0 <= x < W and 0 <= y < H
+        # the base link touches the border: its pixels reach the crop's edge
+        lab = cut.labels_full[t] == 1
+        assert lab[0].any() or lab[-1].any() or lab[:, 0].any() or lab[:, -1].any()
+    with pytest.raises(ValueError, match="fraction"):
+        syn.cut_at_base(seq, 1.0)

@@ -9,6 +9,7 @@ from .synthetic import (
     box_arm,
     capsule_signed_distance,
     chain_vertices,
+    cut_at_base,
     elastic_rod,
     finger_3link,
     random_chain,
@@ -32,4 +33,5 @@ __all__ = [
     "elastic_rod",
     "random_chain",
     "box_arm",
+    "cut_at_base",
 ]

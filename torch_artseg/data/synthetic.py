@@ -54,6 +54,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 __all__ = [
+    "cut_at_base",
     "SyntheticSequence",
     "Background",
     "Lighting",
@@ -1237,6 +1238,61 @@ def _random_scene(rng: np.random.Generator, *, object_hue=None, object_sat=None,
     return dict(object_rgb=obj, background=background, lighting=lighting, shadow=shadow,
                 blur_sigma=rng.uniform(0.3, 0.9), gain_jitter=rng.uniform(0.0, 0.015),
                 object_brighter=bright)
+
+
+def cut_at_base(seq: SyntheticSequence, fraction: float = 0.3) -> SyntheticSequence:
+    """The sequence cropped so that its base link runs out of the image.
+
+    The crop line runs across the image's longer extent of the base link: along x when the
+    base link points mostly along x (on average over the frames), else along y, at
+    ``fraction`` of the way from the base end to the first joint (the end vertex for a rod)
+    in the frame where that lies farthest into the chain's side; the frames keep the
+    side the chain extends to. So in every frame at least ``fraction`` of the base link
+    is outside the picture, as an arm whose shoulder is out of view.
+
+    Args:
+        seq: a :class:`SyntheticSequence`.
+        fraction: in ``(0, 1)`` (default 0.3).
+
+    Returns:
+        A new :class:`SyntheticSequence`: images and label maps cropped, coordinates
+        (``joints``, ``link_axes``, ``centreline``) shifted to the crop's pixel grid;
+        ``info["crop"] = (x0, x1, y0, y1)`` (the kept columns ``x0 .. x1 - 1`` and rows).
+
+    Raises:
+        ValueError: ``fraction`` outside ``(0, 1)``, or a crop that leaves no pixel.
+    """
+    import dataclasses
+
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction: expected a value in (0, 1), got {fraction}")
+    T, H, W = seq.frames.shape[:3]
+    base, first = seq.link_axes[:, 0], seq.link_axes[:, 1]
+    cut = base + fraction * (first - base)  # (T, 2)
+    d = (first - base).mean(0)
+    x0, x1, y0, y1 = 0, W, 0, H
+    if abs(d[0]) >= abs(d[1]):
+        if d[0] > 0:
+            x0 = int(math.ceil(cut[:, 0].max()))
+        else:
+            x1 = int(math.floor(cut[:, 0].min())) + 1
+    elif d[1] > 0:
+        y0 = int(math.ceil(cut[:, 1].max()))
+    else:
+        y1 = int(math.floor(cut[:, 1].min())) + 1
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, W), min(y1, H)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        raise ValueError(f"the crop ({x0}, {x1}, {y0}, {y1}) of a {W}x{H} sequence leaves no image")
+    shift = np.array([x0, y0], dtype=np.float64)
+
+    def crop(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a[:, y0:y1, x0:x1])
+
+    return dataclasses.replace(
+        seq, frames=crop(seq.frames), labels=crop(seq.labels), labels_full=crop(seq.labels_full),
+        occluder=crop(seq.occluder), joints=seq.joints - shift, link_axes=seq.link_axes - shift,
+        centreline=seq.centreline - shift, info={**dict(seq.info), "crop": (x0, x1, y0, y1)})
 
 
 def _ramp(frames: int, onset: int, duration: float) -> np.ndarray:

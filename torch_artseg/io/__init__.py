@@ -11,6 +11,7 @@ from .contours import (
     contour_tangent_angles,
     extract_contour,
     points_away_from,
+    points_inside_image,
     resample_contour,
     signed_area,
 )
@@ -53,6 +54,7 @@ __all__ = [
     # contours
     "extract_contour",
     "points_away_from",
+    "points_inside_image",
     "resample_contour",
     "signed_area",
     "contour_normals",

@@ -27,6 +27,7 @@ __all__ = [
     "contour_normals",
     "contour_tangent_angles",
     "points_away_from",
+    "points_inside_image",
 ]
 
 
@@ -295,3 +296,31 @@ def points_away_from(points: np.ndarray, region: np.ndarray, *, distance: float 
     xi = np.clip(np.rint(p[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.rint(p[:, 1]).astype(int), 0, h - 1)
     return dist[yi, xi] > distance
+
+
+def points_inside_image(points: np.ndarray, image_size: tuple[int, int], *, distance: float = 1.0) -> np.ndarray:
+    """Which contour points lie farther than ``distance`` px inside the image's outermost
+    pixel centres.
+
+    Where an object runs out of the image its silhouette's outline follows the image
+    border (:func:`extract_contour`): those points are where the picture ends, not the
+    object, and must exert no force on the models. ``distance`` is a tolerance of the pixel
+    grid (the sub-pixel refinement moves border points by up to about a pixel), not a size.
+
+    Args:
+        points: ``(N, 2)`` float ``(x, y)`` pixel coordinates (from the centre of the
+            top-left pixel).
+        image_size: ``(W, H)``.
+        distance: px, >= 0 (default 1.0).
+
+    Returns:
+        ``bool (N,)``: True where ``distance < x < W - 1 - distance`` and likewise for y.
+    """
+    p = _as_points(points)
+    if len(image_size) != 2 or min(int(v) for v in image_size) < 1:
+        raise ValueError(f"image_size: expected (W, H) of positive ints, got {image_size!r}")
+    if not distance >= 0:
+        raise ValueError(f"distance: expected >= 0, got {distance}")
+    w, h = (int(v) for v in image_size)
+    x, y = p[:, 0], p[:, 1]
+    return (x > distance) & (x < w - 1 - distance) & (y > distance) & (y < h - 1 - distance)

@@ -517,6 +517,7 @@ class ArticulatedTracker:
         self._next_part = 1
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
+        self._border: Tensor | None = None  # this step's data on the image border (see step)
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
@@ -592,6 +593,7 @@ class ArticulatedTracker:
                     weights = self._assign(points, model, ids, u_s)
                 if accept is not None:
                     weights = weights * accept.to(weights.dtype)
+                weights = self._off_border(weights, whole)
                 if r == 0:
                     coast = self._coasting(ids, weights)
                     if bool(coast.any()):
@@ -612,10 +614,20 @@ class ArticulatedTracker:
                 weights = self._assign(points, model, ids, u_s)
             if accept is not None:
                 weights = weights * accept.to(weights.dtype)
+            weights = self._off_border(weights, whole)
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
         if o.section_guard is not None and self._guard_sections(ids, rms):
             return self._fit(points, init, ids, accept, occluded=occluded, u_s=u_s)
         return model, weights, rms
+
+    def _off_border(self, weights: Tensor, held: Tensor) -> Tensor:
+        """``weights (K, N)`` with the data on the image border (this step's ``border``)
+        exerting no force on the parts whose length is held ``(K,)``: their outline is
+        known, and where the picture ends is not their end."""
+        b = self._border
+        if b is None or not bool(held.any()):
+            return weights
+        return weights.masked_fill(held.unsqueeze(-1) & b.unsqueeze(0), 0.0)
 
     def _zone_margins(self, ids: list[int], params: PartParams) -> Tensor | None:
         """``(K, 2)`` least distances of the bending zones of parts ``ids`` (with parameters
@@ -755,7 +767,8 @@ class ArticulatedTracker:
         return weights
 
     # ------------------------------------------------------------------ public
-    def step(self, points: Tensor, *, allow_split: bool = True, occluded: bool | None = None) -> FrameState:
+    def step(self, points: Tensor, *, allow_split: bool = True, occluded: bool | None = None,
+             border: Tensor | None = None) -> FrameState:
         """Process the next frame's contour.
 
         Args:
@@ -769,6 +782,12 @@ class ArticulatedTracker:
                 its part poses neither establish a joint nor enter a joint's solution, and
                 the parts born of a split bend as easily as the first part
                 (``TrackerOptions.child_bending_stiffness``). Default: ``not allow_split``.
+            border: optional ``(N,)`` bool, True for the points where the outline follows
+                the image border (the object runs out of the picture there,
+                :func:`~torch_artseg.io.points_inside_image`): they exert no force on
+                the parts whose length is held (their outline is known; where the picture
+                ends is not their end). A part still adapting its length fits them (a
+                link cut by the border from the start is modelled as far as it is seen).
 
         Returns:
             :class:`FrameState`.
@@ -779,6 +798,12 @@ class ArticulatedTracker:
         if points.shape[0] < 16:
             raise ValueError(f"points: expected at least 16 contour points, got {points.shape[0]}")
         points = points.to(dtype=self.dtype, device=self.device)
+        if border is not None:
+            check_shape(border, (points.shape[0],), "border")
+            border = border.to(device=self.device, dtype=torch.bool)
+            if not bool(border.any()):
+                border = None
+        self._border = border
         self.frame += 1
         t = self.frame
         if not self.parts:
