@@ -196,6 +196,12 @@ def test_near_gap_marks_the_points_next_to_a_gap():
     cut = torch.cat([ring[:80], ring[120:]])  # 40 points hidden
     near = ArticulatedTracker._near_gap(cut)(3.0)
     assert bool(near[79]) and bool(near[80]) and not bool(near[40]) and not bool(near[0])
+    # points on the image border count as a gap: their neighbours' turning is the picture's
+    border = torch.zeros(200, dtype=torch.bool)
+    border[100:110] = True
+    near = ArticulatedTracker._near_gap(ring, border)(3.0)
+    assert bool(near[99:111].all()) and not bool(near[:90].any()) and not bool(near[120:].any())
+    assert ArticulatedTracker._near_gap(ring, torch.zeros(200, dtype=torch.bool)) is None
 
 
 def test_a_coasting_part_stays_joined_to_its_seen_neighbour():

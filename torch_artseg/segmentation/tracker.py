@@ -788,6 +788,8 @@ class ArticulatedTracker:
                 the parts whose length is held (their outline is known; where the picture
                 ends is not their end). A part still adapting its length fits them (a
                 link cut by the border from the start is modelled as far as it is seen).
+                The outline's turning next to them, the picture's corners, is not taken
+                for a kink (as next to a gap).
 
         Returns:
             :class:`FrameState`.
@@ -1006,7 +1008,7 @@ class ArticulatedTracker:
             return None
         sm, corr = match
         best = None
-        gap = self._near_gap(points)
+        gap = self._near_gap(points, self._border)
         for i, part in enumerate(self.parts):
             p = part.params
             hw = float(p.half_width()[0])
@@ -1099,12 +1101,16 @@ class ArticulatedTracker:
         return bool(near.any()) and float(strength[near].max()) >= kink_threshold(report.theta, self.options.thresholds)
 
     @staticmethod
-    def _near_gap(points: Tensor):
+    def _near_gap(points: Tensor, border: Tensor | None = None):
         """None for a contour without gaps, else ``f(reach) -> (N,) bool``: the points within
-        ``reach`` px (along the contour) of a gap, where its turning is meaningless."""
+        ``reach`` px (along the contour) of a gap, where its turning is meaningless.
+        ``border``: optional ``(N,)`` bool, points on the image border, which count as a
+        gap (the outline's corners there are the picture's, not the object's)."""
         d = (points.roll(-1, 0) - points).norm(dim=-1)  # d[i]: from point i to i + 1
         spacing = float(d.median())
         ends = torch.nonzero(d > 4.0 * spacing).flatten()
+        if border is not None:
+            ends = torch.cat([ends, torch.nonzero(border).flatten()])
         if ends.numel() == 0:
             return None
         N = points.shape[0]
