@@ -12,7 +12,9 @@ used while developing. Each run goes through the whole pipeline and is measured 
 split delays).
 
 Writes ``experiments/out/other_renderer.csv``. ``--styles`` picks styles (comma-separated,
-default all of :data:`STYLES`), ``--seeds`` the motion seeds.
+default all of :data:`STYLES`), ``--seeds`` the motion seeds. ``--border F`` crops each
+sequence so that its base link runs out of the image (as ``decomposition.py --border``);
+``--image-border keep`` fits the outline along the image border as the object's.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decomposition import _read_png_labels, label_accuracy, result_row, write_rows  # noqa: E402
 
-from torch_artseg.data import random_chain  # noqa: E402
+from torch_artseg.data import cut_at_base, random_chain  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
 from torch_artseg.pipeline import run_sequence, write_synthetic_frames  # noqa: E402
 
@@ -185,15 +187,17 @@ def choices(ap: argparse.ArgumentParser, flag: str, value: str, known) -> list[s
     return picked
 
 
-def run_frames(name: str, seq, frames: np.ndarray, root: Path, truth: np.ndarray | None) -> tuple[dict, Path]:
+def run_frames(name: str, seq, frames: np.ndarray, root: Path, truth: np.ndarray | None, *,
+               image_border: str = "cut") -> tuple[dict, Path]:
     """Write ``frames`` (``(T, H, W, 3)`` uint8 RGB) as ``root/name/frames/NNNN.png``, run
-    the whole pipeline into ``root/name/result`` and measure it against ``seq``'s ground
+    the whole pipeline into ``root/name/result`` (``image_border``: of
+    :func:`~torch_artseg.pipeline.run_sequence`) and measure it against ``seq``'s ground
     truth (``truth``: the labels drawn with the frames, None: ``seq.labels``); returns the
     metrics row and the results folder."""
     fd = root / name / "frames"
     write_synthetic_frames(frames, fd)
     out = root / name / "result"
-    res = run_sequence(open_frames(fd), out)
+    res = run_sequence(open_frames(fd), out, image_border=image_border)
     return result_row(name, seq, out, res, truth=truth), out
 
 
@@ -208,7 +212,14 @@ def main(argv=None) -> int:
                          "('late', as in the paper's Fig. 6) or during them ('mid'); the CSV then also has "
                          "the label accuracy on the occluded frames (visible object pixels) and the "
                          "fraction of occluder pixels labelled as a part")
+    ap.add_argument("--border", type=float, default=None, metavar="F",
+                    help="crop each sequence so that its base link runs out of the image at F of its length "
+                         "(the crop of torch_artseg.data.cut_at_base; the CSV stem gets _bF)")
+    ap.add_argument("--image-border", choices=("cut", "keep"), default="cut",
+                    help="run_sequence(image_border=...) (keep: the stem gets _keep)")
     args = ap.parse_args(argv)
+    if args.border is not None and not 0 < args.border < 1:
+        ap.error("--border: expected a fraction in (0, 1)")
     styles = choices(ap, "--styles", args.styles, STYLES)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
@@ -222,8 +233,13 @@ def main(argv=None) -> int:
                 occ = None if args.occluder is None else \
                     occluder_path(seq, np.random.default_rng(77000 + 1000 * si + 10 * s + n_links), args.occluder)
                 frames, labels, occ_mask = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], occ)
+                if args.border is not None:
+                    seq = cut_at_base(seq, args.border)
+                    x0, x1, y0, y1 = seq.info["crop"]
+                    frames, labels, occ_mask = (np.ascontiguousarray(a[:, y0:y1, x0:x1])
+                                                for a in (frames, labels, occ_mask))
                 name = f"{st}_{n_links}_s{s}"
-                row, out = run_frames(name, seq, frames, root, labels)
+                row, out = run_frames(name, seq, frames, root, labels, image_border=args.image_border)
                 if occ is not None:
                     pred = _read_png_labels(out / "labels", labels.shape[0])
                     on = occ_mask.reshape(len(occ_mask), -1).any(-1)
@@ -233,6 +249,10 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     stem = "other_renderer" if args.occluder is None else f"other_renderer_occluder_{args.occluder}"
+    if args.border is not None:
+        stem += f"_b{args.border:g}"
+    if args.image_border != "cut":
+        stem += f"_{args.image_border}"
     path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
