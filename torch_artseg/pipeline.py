@@ -394,8 +394,9 @@ def run_sequence(
             :func:`~torch_artseg.io.points_inside_image`). ``"cut"`` (default): those
             points exert no force on the parts whose length is held (the tracker's
             ``step(border=...)``): a link that leaves the picture keeps its known length
-            instead of being pushed back to where the picture ends. ``"keep"``: they are
-            the object's outline for every part. Frames whose silhouette does not touch
+            instead of being pushed back to where the picture ends; and the outline's
+            corners next to them are not taken for kinks. ``"keep"``: they are the
+            object's outline for every part. Frames whose silhouette does not touch
             the border are the same either way.
 
     Returns:

@@ -202,6 +202,11 @@ def test_near_gap_marks_the_points_next_to_a_gap():
     near = ArticulatedTracker._near_gap(ring, border)(3.0)
     assert bool(near[99:111].all()) and not bool(near[:90].any()) and not bool(near[120:].any())
     assert ArticulatedTracker._near_gap(ring, torch.zeros(200, dtype=torch.bool)) is None
+    tr = ArticulatedTracker()
+    with pytest.raises(ValueError, match="border"):
+        tr.step(ring, border=border[:10])
+    with pytest.raises(TypeError, match="bool"):
+        tr.step(ring, border=border.double())
 
 
 def test_a_coasting_part_stays_joined_to_its_seen_neighbour():

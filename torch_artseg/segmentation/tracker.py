@@ -802,7 +802,9 @@ class ArticulatedTracker:
         points = points.to(dtype=self.dtype, device=self.device)
         if border is not None:
             check_shape(border, (points.shape[0],), "border")
-            border = border.to(device=self.device, dtype=torch.bool)
+            if border.dtype != torch.bool:
+                raise TypeError(f"border: expected a bool tensor, got {border.dtype}")
+            border = border.to(device=self.device)
             if not bool(border.any()):
                 border = None
         self._border = border
