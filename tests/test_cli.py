@@ -258,3 +258,8 @@ def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, mo
 def test_nearest_labels_turns_the_overlap_order_off(seq, tmp_path, capsys, monkeypatch):
     seen = _fit_with_and_without("--nearest-labels", "overlap", seq, tmp_path, capsys, monkeypatch)
     assert seen == [True, False]
+
+
+def test_keep_border_fits_the_image_border_as_outline(seq, tmp_path, capsys, monkeypatch):
+    seen = _fit_with_and_without("--keep-border", "image_border", seq, tmp_path, capsys, monkeypatch)
+    assert seen == ["cut", "keep"]

@@ -132,6 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="label the pixels where two joined parts overlap by the nearest part's "
                           "surface always (by default the shading shows, per joint, whether one part "
                           "is drawn over the other, and its whole round end is then labelled its own)")
+    fit.add_argument("--keep-border", action="store_true",
+                     help="fit the outline along the image border as the object's edge (by default, "
+                          "where the object runs out of the picture, those points do not push a part "
+                          "of known length back into it, nor are its corners there taken for kinks; "
+                          "the planar path only)")
     demo = sub.add_parser(
         "demo", parents=[common, tuning], help="run on a built-in synthetic sequence",
         description="Render a synthetic articulated sequence into DIR/frames, fit it into DIR, "
@@ -190,7 +195,8 @@ def _run(frames, out: Path, args, masks=None):
     try:
         return run_sequence(frames, out, masks=masks, options=_options(args), spacing=args.spacing,
                             progress=lambda i, n: bar.update(1), segmenter=_segmenter(args),
-                            overlap=not getattr(args, "nearest_labels", False))
+                            overlap=not getattr(args, "nearest_labels", False),
+                            image_border="keep" if getattr(args, "keep_border", False) else "cut")
     finally:
         bar.close()
 
