@@ -20,6 +20,7 @@ sequence so that its base link runs out of the image (as ``decomposition.py --bo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -234,10 +235,10 @@ def main(argv=None) -> int:
                     occluder_path(seq, np.random.default_rng(77000 + 1000 * si + 10 * s + n_links), args.occluder)
                 frames, labels, occ_mask = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], occ)
                 if args.border is not None:
-                    seq = cut_at_base(seq, args.border)
-                    x0, x1, y0, y1 = seq.info["crop"]
-                    frames, labels, occ_mask = (np.ascontiguousarray(a[:, y0:y1, x0:x1])
-                                                for a in (frames, labels, occ_mask))
+                    # this renderer's frames and truth, cropped with the chain's coordinates
+                    seq = cut_at_base(dataclasses.replace(seq, frames=frames, labels=labels, occluder=occ_mask),
+                                      args.border)
+                    frames, labels, occ_mask = seq.frames, seq.labels, seq.occluder
                 name = f"{st}_{n_links}_s{s}"
                 row, out = run_frames(name, seq, frames, root, labels, image_border=args.image_border)
                 if occ is not None:

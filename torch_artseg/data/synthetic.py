@@ -48,7 +48,7 @@ Gaussian sensor noise, then rounding to ``uint8``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -1262,8 +1262,6 @@ def cut_at_base(seq: SyntheticSequence, fraction: float = 0.3) -> SyntheticSeque
     Raises:
         ValueError: ``fraction`` outside ``(0, 1)``, or a crop that leaves no pixel.
     """
-    import dataclasses
-
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"fraction: expected a value in (0, 1), got {fraction}")
     T, H, W = seq.frames.shape[:3]
@@ -1289,7 +1287,7 @@ def cut_at_base(seq: SyntheticSequence, fraction: float = 0.3) -> SyntheticSeque
     def crop(a: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(a[:, y0:y1, x0:x1])
 
-    return dataclasses.replace(
+    return replace(
         seq, frames=crop(seq.frames), labels=crop(seq.labels), labels_full=crop(seq.labels_full),
         occluder=crop(seq.occluder), joints=seq.joints - shift, link_axes=seq.link_axes - shift,
         centreline=seq.centreline - shift, info={**dict(seq.info), "crop": (x0, x1, y0, y1)})

@@ -1647,8 +1647,8 @@ class ArticulatedTracker3D:
                 continue  # a new part's pose is still converging: its motion is not the joint's
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
             hw = float(torch.minimum(_half_width(pa.params), _half_width(pb.params))[0])
+            prior = j.prior if j.prior is not None else (j.p_a, j.p_b)
             if not j.established:
-                prior = j.prior if j.prior is not None else (j.p_a, j.p_b)
                 # all frames so far, else the recent ones (early frames may be inconsistent)
                 if self._solve(j, j.frames, hw, prior) or (
                         len(j.frames) > o.joint_window and self._solve(j, j.frames[-o.joint_window:], hw, prior)):
@@ -1662,7 +1662,6 @@ class ArticulatedTracker3D:
                 # parts' axes): without those the estimate drifts off the axes, along the
                 # hinge axis that eq. 8 leaves free, wherever the parts' fitted frames are
                 # biased (one-sided scans pull them towards the camera)
-                prior = j.prior if j.prior is not None else (j.p_a, j.p_b)
                 j.state = axis_joint_update(j.state, Ra[0], ca[0], Rb[0], cb[0], prior=prior,
                                             noise=o.joint_noise * hw, ridge=o.joint_ridge,
                                             axis_weight=o.joint_axis_prior, process_noise=1e-3 * hw)
