@@ -381,3 +381,24 @@ def test_result_energy_and_rms_are_those_of_the_returned_parameters():
     torch.testing.assert_close(res.rms, corr.sq_dist.mean(-1).sqrt(), rtol=1e-9, atol=1e-12)
     e = data_energy(data, samples, index=corr.index)
     torch.testing.assert_close(res.energy, e, rtol=1e-9, atol=1e-12)
+
+
+def test_damping_that_is_not_positive_definite_falls_back_to_its_diagonal():
+    """A degenerate part makes the Gauss-Newton damping singular to rounding: the fit then
+    preconditions that item with the matrix's (positive) diagonal instead of failing."""
+    from torch_artseg.fitting.fit import _positive_definite
+
+    good = torch.tensor([[4.0, 1.0], [1.0, 3.0]], dtype=F64)
+    singular = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=F64) * 1e6  # rank 1
+    zero_row = torch.tensor([[2.0, 0.0], [0.0, 0.0]], dtype=F64)
+    nan = torch.tensor([[float("nan"), 0.0], [0.0, 5.0]], dtype=F64)
+    D = torch.stack([good, singular, zero_row, nan])
+    out = _positive_definite(D)
+    assert torch.equal(out[0], good)  # positive definite: kept
+    assert int(torch.linalg.cholesky_ex(out)[1].abs().sum()) == 0
+    for k in (1, 2, 3):
+        assert torch.count_nonzero(out[k] - torch.diag(torch.diagonal(out[k]))) == 0
+    assert torch.allclose(torch.diagonal(out[1]), torch.full((2,), 1e6, dtype=F64))
+    assert float(out[2, 1, 1]) > 0 and float(out[2, 0, 0]) == 2.0
+    assert float(out[3, 0, 0]) == 1.0 and float(out[3, 1, 1]) == 5.0
+    assert torch.equal(_positive_definite(good.expand(3, 2, 2)), good.expand(3, 2, 2))

@@ -230,6 +230,24 @@ def _global_jacobian(model: PartModel, u_corr: Tensor, names: list[str], items: 
     return J.permute(1, 2, 3, 0)
 
 
+def _positive_definite(D: Tensor) -> Tensor:
+    """``D (B, P, P)`` with each matrix that is not numerically positive definite (its
+    Cholesky factorisation fails: a degenerate part, e.g. a length or width shrunk to
+    nothing, makes the Gauss-Newton matrix singular to rounding) replaced by its diagonal,
+    each entry at least ``1e-12`` of the largest (non-finite entries: 1). The damping is
+    a preconditioner: any positive definite one gives descent steps."""
+    _, info = torch.linalg.cholesky_ex(D)
+    bad = info != 0
+    if not bool(bad.any()):
+        return D
+    d = torch.diagonal(D[bad], dim1=-2, dim2=-1)
+    d = torch.where(torch.isfinite(d), d, torch.ones_like(d))
+    d = torch.maximum(d, 1e-12 * d.abs().amax(-1, keepdim=True).clamp_min(1.0))
+    D = D.clone()
+    D[bad] = torch.diag_embed(d)
+    return D
+
+
 def _field(p: PartParams, name: str) -> Tensor:
     """The named global parameter of ``p`` (a field of its pose, shape or deformation)."""
     for group in (p.pose, p.shape, p.deformation):
@@ -523,6 +541,7 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                         # decouple held entries: zero their rows/columns, unit diagonal
                         keep = (~sel(hold)).to(D.dtype)
                         D = D * keep.unsqueeze(-1) * keep.unsqueeze(-2) + torch.diag_embed(sel(hold).to(D.dtype))
+                    D = _positive_definite(D)
                     if items is not None:
                         D_full = D_prev.clone()
                         D_full[items] = D
