@@ -13,7 +13,10 @@ motion families:
 - ``together``: every joint starts bending at the same frame, at the same pace;
 - ``small``: bends of only 22-32 degrees (just past the 15 degrees of the split delay);
 - ``fast``: each bend takes only 6-10 frames (up to about 13 degrees a frame);
-- ``late``: the bends start at frame 28-35 and take 10-15 frames.
+- ``late``: the bends start at frame 28-35 and take 10-15 frames;
+- ``bent``: the chain does not start straight: each joint is bent by 25-45 degrees from
+  the first frame, then bends further, the same way, by 30-50 degrees from frame 5-24 on
+  (its ``split_delay`` counts from frame 0, where every joint is already past 15 degrees).
 
 Each chain is rendered twice: by the project's renderer (:func:`torch_artseg.data.render_chain`,
 a random scene) and by the second renderer of ``other_renderer.py`` (style ``soft_shadow_jpeg``
@@ -40,7 +43,7 @@ from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
 from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
 from torch_artseg.data.synthetic import _place, _ramp, _random_scene, _segments_clear  # noqa: E402
 
-FAMILIES = ("swing", "drift", "wave", "together", "small", "fast", "late")
+FAMILIES = ("swing", "drift", "wave", "together", "small", "fast", "late", "bent")
 T = 60
 MARGIN = 10.0
 
@@ -59,6 +62,14 @@ def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
 
     if family == "late":
         s = int(rng.integers(28, 36))
+    if family == "bent":
+        for j in range(n_joints):
+            sg = rng.choice([-1.0, 1.0])
+            q0 = sg * math.radians(rng.uniform(25.0, 45.0))
+            onset = s + int(rng.integers(0, 10))
+            dur = rng.uniform(0.5, 0.85) * (T - 1 - onset)
+            q[:, j] = q0 + sg * math.radians(rng.uniform(30.0, 50.0)) * _ramp(T, onset, dur)
+        return dict(q=q, shift=shift, rot=rot, straight=0)
     dur_0 = 0.0  # the first joint's duration ("together": every joint's)
     for j in range(n_joints):
         rest = T - 1 - s

@@ -848,3 +848,24 @@ def test_fit_rtol_is_the_fits_tolerance(monkeypatch):
     assert steps[1e-2] < steps[1e-5]
     with pytest.raises(ValueError, match="fit_rtol"):
         TrackerOptions(fit_rtol=-1.0)
+
+
+@pytest.mark.parametrize("angle,lengths,radius", [(40.0, (90.0, 80.0), 9.0), (45.0, (80.0, 80.0), 11.0)])
+def test_a_still_chain_bent_from_the_first_frame_keeps_its_part(angle, lengths, radius):
+    """The first part's first fit starts from the contour's moments, a guess whose
+    difference from the fit is no motion: its pose filter starts still. (It used to start
+    with that difference as its velocity: on a chain already bent when first seen, a
+    straight ellipse through its centroid, the lone part then slid 36-38 px over 10
+    frames of a still chain; one shrank to a line and lost its data.)"""
+    a = np.full((10, 1), np.radians(angle))
+    seq = render_chain(lengths=list(lengths), radii=[radius, radius], joint_angles=a, base_xy=(80.0, 150.0),
+                       base_angle=-0.3, seed=3)
+    tr, states = _track(seq, 10)
+    assert len(tr.parts) == 1
+    part = tr.parts[0]
+    hw = float(part.params.half_width()[0])
+    assert abs(hw - radius) < 0.1 * radius
+    x = [s.params.pose.translation[0] for s in states]
+    assert float((x[-1] - x[0]).norm()) < 0.25 * hw
+    rms = [float(s.rms[0]) for s in states]
+    assert max(rms[1:]) <= 1.1 * rms[0]

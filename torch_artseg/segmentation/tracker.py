@@ -995,7 +995,10 @@ class ArticulatedTracker:
         for i, part in enumerate(self.parts):
             new = fitted.select(slice(i, i + 1))
             if record or not part.rms_history:
-                part.prev = part.params if record else None
+                # a part's previous parameters are those of a previous frame's fit: a
+                # part fitted for the first time started from a guess (the contour's
+                # moments, a split's measurements), whose difference from the fit is no motion
+                part.prev = part.params if record and part.rms_history else None
                 part.rms_history.append(float(rms[i]))
                 part.theta_history.append(float(new.bending_angle()[0]))
             else:
