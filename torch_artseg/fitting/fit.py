@@ -234,7 +234,8 @@ def _positive_definite(D: Tensor) -> Tensor:
     """``D (B, P, P)`` with each matrix that is not numerically positive definite (its
     Cholesky factorisation fails: a degenerate part, e.g. a length or width shrunk to
     nothing, makes the Gauss-Newton matrix singular to rounding) replaced by its diagonal,
-    each entry at least ``1e-12`` of the largest (non-finite entries: 1). The damping is
+    each entry at least ``1e-12`` times the largest and at least ``1e-12`` (non-finite
+    entries: 1). The damping is
     a preconditioner: any positive definite one gives descent steps."""
     _, info = torch.linalg.cholesky_ex(D)
     bad = info != 0
