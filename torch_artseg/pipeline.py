@@ -536,14 +536,12 @@ def run_sequence(
                     cut = [q[points_away_from(q, occ.foreign)] for q in pieces]
                     if sum(len(q) for q in cut) >= MIN_CONTOUR_POINTS:
                         pts = np.concatenate(cut, 0)
-                border = None
-                if image_border == "cut" and len(pts) >= 3:
-                    border = ~points_inside_image(pts, image_size)
                 if len(pts) < MIN_CONTOUR_POINTS:
                     raise InputError(
                         f"the object in frame {label} is too small: its outline has {len(pts)} "
                         f"points at {used_spacing:g} px spacing (at least {MIN_CONTOUR_POINTS} needed)"
                     )
+                border = ~points_inside_image(pts, image_size) if image_border == "cut" else None
             except InputError:
                 raise
             except ValueError as exc:  # e.g. an empty mask reported by extract_contour

@@ -235,8 +235,8 @@ def _positive_definite(D: Tensor) -> Tensor:
     Cholesky factorisation fails: a degenerate part, e.g. a length or width shrunk to
     nothing, makes the Gauss-Newton matrix singular to rounding) replaced by its diagonal,
     each entry at least ``1e-12`` times the largest and at least ``1e-12`` (non-finite
-    entries: 1). The damping is
-    a preconditioner: any positive definite one gives descent steps."""
+    entries: 1). The damping is a preconditioner: any positive definite one gives descent
+    steps."""
     _, info = torch.linalg.cholesky_ex(D)
     bad = info != 0
     if not bool(bad.any()):

@@ -577,7 +577,6 @@ class ArticulatedTracker:
             u_s = contour_u_even(init.shape, o.n_samples)
         fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=o.fit_rtol, robust="cauchy",
                            robust_scale=o.robust_scale)
-        weights = torch.ones(K, N, dtype=points.dtype, device=points.device)
         # a new part's shape may adapt during its first frames, then is held (rigid parts): its
         # cross-section (half-width, squareness, tapering) for section_frames, the rest
         # (its length) for shape_frames
@@ -589,11 +588,7 @@ class ArticulatedTracker:
                  if bool(whole.any() or section.any()) else None)
         for r in range(o.rounds if K > 1 else 1):
             with torch.no_grad():
-                if K > 1:
-                    weights = self._assign(points, model, ids, u_s)
-                if accept is not None:
-                    weights = weights * accept.to(weights.dtype)
-                weights = self._off_border(weights, whole)
+                weights = self._data_weights(points, model, ids, u_s, accept, whole)
                 if r == 0:
                     coast = self._coasting(ids, weights)
                     if bool(coast.any()):
@@ -610,15 +605,26 @@ class ArticulatedTracker:
         with torch.no_grad():
             samples = model(u_s)
             corr = closest_points(data, samples, search="vertex")
-            if K > 1:
-                weights = self._assign(points, model, ids, u_s)
-            if accept is not None:
-                weights = weights * accept.to(weights.dtype)
-            weights = self._off_border(weights, whole)
+            weights = self._data_weights(points, model, ids, u_s, accept, whole)
             rms = torch.sqrt((weights * corr.sq_dist).sum(-1) / weights.sum(-1).clamp_min(1e-12))
         if o.section_guard is not None and self._guard_sections(ids, rms):
             return self._fit(points, init, ids, accept, occluded=occluded, u_s=u_s)
         return model, weights, rms
+
+    def _data_weights(self, points: Tensor, model: PartModel, ids: list[int], u_s: Tensor,
+                      accept: Tensor | None, held: Tensor) -> Tensor:
+        """Force weights ``(K, N)`` of the data on the parts ``ids`` (``model``): the
+        assignment (:meth:`_assign`; all data for a lone part), times the gate ``accept``
+        ``(K, N)`` if any, without the image border's data on the parts whose length is
+        held ``(K,)`` (:meth:`_off_border`)."""
+        K = len(ids)
+        if K > 1:
+            weights = self._assign(points, model, ids, u_s)
+        else:
+            weights = torch.ones(K, points.shape[0], dtype=points.dtype, device=points.device)
+        if accept is not None:
+            weights = weights * accept.to(weights.dtype)
+        return self._off_border(weights, held)
 
     def _off_border(self, weights: Tensor, held: Tensor) -> Tensor:
         """``weights (K, N)`` with the data on the image border (this step's ``border``)
