@@ -15,6 +15,13 @@ Writes ``experiments/out/other_renderer.csv``. ``--styles`` picks styles (comma-
 default all of :data:`STYLES`), ``--seeds`` the motion seeds. ``--border F`` crops each
 sequence so that its base link runs out of the image (as ``decomposition.py --border``);
 ``--image-border keep`` fits the outline along the image border as the object's.
+``--occluder late|mid`` draws an occluder over each sequence and, side by side, runs the
+same frames without it (``--no-clear`` skips that run): the ``clear_*`` columns hold its
+part count, joint errors and its labels' accuracy on the occluded run's frames and visible
+object pixels, the measure to hold ``label_acc_occluded_frames`` against when the occluder
+passes before every part is found; ``*_found`` and ``*_both``: both runs' labels over the
+occluded frames in which the clear run (``found``) or both runs (``both``) have all their
+parts, as in ``occlusion.py``.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decomposition import _read_png_labels, label_accuracy, result_row, write_rows  # noqa: E402
+from occlusion import _part_counts  # noqa: E402
 
 from torch_artseg.data import cut_at_base, random_chain  # noqa: E402
 from torch_artseg.io import open_frames  # noqa: E402
@@ -213,6 +221,10 @@ def main(argv=None) -> int:
                          "('late', as in the paper's Fig. 6) or during them ('mid'); the CSV then also has "
                          "the label accuracy on the occluded frames (visible object pixels) and the "
                          "fraction of occluder pixels labelled as a part")
+    ap.add_argument("--no-clear", action="store_true",
+                    help="with --occluder: do not also run each sequence without its occluder (the CSV's "
+                         "clear_* columns: that run's part count, joint errors and labels on the occluded "
+                         "run's frames and visible object pixels)")
     ap.add_argument("--border", type=float, default=None, metavar="F",
                     help="crop each sequence so that its base link runs out of the image at F of its length "
                          "(the crop of torch_artseg.data.cut_at_base; the CSV stem gets _bF)")
@@ -234,11 +246,19 @@ def main(argv=None) -> int:
                 occ = None if args.occluder is None else \
                     occluder_path(seq, np.random.default_rng(77000 + 1000 * si + 10 * s + n_links), args.occluder)
                 frames, labels, occ_mask = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], occ)
+                # the same frames without the occluder (same object, background and noise: the
+                # occluder draws no random numbers)
+                clear = render(seq, np.random.default_rng(1000 * si + s), STYLES[st], None)[:2] \
+                    if occ is not None and not args.no_clear else None
                 if args.border is not None:
                     # this renderer's frames and truth, cropped with the chain's coordinates
-                    seq = cut_at_base(dataclasses.replace(seq, frames=frames, labels=labels, occluder=occ_mask),
+                    whole = seq
+                    seq = cut_at_base(dataclasses.replace(whole, frames=frames, labels=labels, occluder=occ_mask),
                                       args.border)
                     frames, labels, occ_mask = seq.frames, seq.labels, seq.occluder
+                    if clear is not None:
+                        c = cut_at_base(dataclasses.replace(whole, frames=clear[0], labels=clear[1]), args.border)
+                        clear = (c.frames, c.labels)
                 name = f"{st}_{n_links}_s{s}"
                 row, out = run_frames(name, seq, frames, root, labels, image_border=args.image_border)
                 if occ is not None:
@@ -247,6 +267,24 @@ def main(argv=None) -> int:
                     row["occluded_frames"] = f"{occ['start']}-{occ['end'] - 1}"
                     row["label_acc_occluded_frames"] = round(label_accuracy(labels[on], pred[on]), 4)
                     row["occluder_labelled"] = round(float((pred[occ_mask] != 0).mean()), 4)
+                if clear is not None:
+                    crow, cout = run_frames(f"{name}_clear", seq, clear[0], root, clear[1],
+                                            image_border=args.image_border)
+                    T = labels.shape[0]
+                    cpred = _read_png_labels(cout / "labels", T)
+                    row["clear_parts"] = crow["parts"]
+                    row["clear_joint_err_median_px"] = crow["joint_err_median_px"]
+                    # the clear run's labels on the occluded run's frames and visible object pixels
+                    row["clear_label_acc_occluded_frames"] = round(label_accuracy(labels[on], cpred[on]), 4)
+                    # as occlusion.py: the occluded frames in which the clear run has all its
+                    # parts (a part cannot be labelled before its split), and in which both have
+                    found = _part_counts(cout, T) == seq.n_links
+                    both = found & (_part_counts(out, T) == seq.n_links)
+                    for key, sel in (("found", on & found), ("both", on & both)):
+                        row[f"occluded_frames_{key}"] = int(sel.sum())
+                        for prefix, p in (("", pred), ("clear_", cpred)):
+                            row[f"{prefix}label_acc_occluded_{key}"] = \
+                                round(label_accuracy(labels[sel], p[sel]), 4) if sel.any() else float("nan")
                 rows.append(row)
                 print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     stem = "other_renderer" if args.occluder is None else f"other_renderer_occluder_{args.occluder}"
