@@ -57,7 +57,7 @@ from .io import (
 )
 from .io.appearance import OcclusionDetector
 from .io.silhouette import components as silhouette_components
-from .io.silhouette import components_touching
+from .io.silhouette import components_touching, within_distance
 from .io.results import SUMMARY_VERSION
 from .models.part import PartModel, contour_u_even, part_points
 from .segmentation.labels import capsules, label_pixels
@@ -568,8 +568,15 @@ def run_sequence(
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
                 if order is not None and state.joints:
                     pairs = [(j.a, j.b, np.array(xy)) for (j, _), xy in zip(state.joints, joints_xy)]
-                    if not merged:  # an occluder's colours would be taken for a profile's
+                    if not merged:
                         order.update(frame, labels, caps, pairs)
+                    else:
+                        # an occluder's colours (and its shadow's, its edge's) would be taken for
+                        # a profile's: the evidence comes from the pixels farther than the widest
+                        # part's half-width from what was cut out of the silhouette
+                        wmax = max(float(c.vertex_widths().max()) for c in caps)
+                        order.update(frame, labels, caps, pairs,
+                                     exclude=within_distance((raw & ~visible) | occ.foreign, wmax))
                     labels = order.apply(labels, visible, caps, pairs)
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:

@@ -510,3 +510,25 @@ def test_a_deep_shadow_next_to_a_light_object_on_a_dark_grey_background(scene, s
 def test_deep_shadow_margin_validation():
     with pytest.raises(ValueError, match="deep_shadow_margin"):
         Segmenter(deep_shadow_margin=-1.0)
+
+
+def test_within_distance():
+    from torch_artseg.io.silhouette import within_distance
+
+    m = np.zeros((30, 40), bool)
+    m[10, 12] = True
+    m[20:23, 30:33] = True
+    yy, xx = np.mgrid[0:30, 0:40]
+    ys, xs = np.nonzero(m)
+    d = np.hypot(xx[..., None] - xs, yy[..., None] - ys).min(-1)  # brute force
+    for r in (0.0, 1.0, 2.5, 6.0):
+        got = within_distance(m, r)
+        # the precise distance transform is exact to rounding away from the boundary
+        np.testing.assert_array_equal(got[np.abs(d - r) > 1e-3], (d <= r)[np.abs(d - r) > 1e-3])
+    assert (within_distance(m, 0.0) == m).all()
+    assert not within_distance(np.zeros_like(m), 3.0).any()
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="distance"):
+            within_distance(m, bad)
+    with pytest.raises(ValueError, match="mask"):
+        within_distance(np.zeros((2, 3, 4), bool), 1.0)

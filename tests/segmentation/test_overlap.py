@@ -184,3 +184,29 @@ def test_decisions_hold_with_capsules_fitted_2px_off(draw, front, off):
                AxisSegment(2, j, segs[1].end, segs[1].half_width + 1.5)]
         order.update(img, label_pixels(truth > 0, fit, margin=math.inf), fit, [(1, 2, j)])
     assert order.front(1, 2) == front
+
+
+def test_excluded_pixels_enter_no_evidence():
+    """``update(exclude=...)`` (an occluder's pixels): excluded pixels are no part's, a
+    joint whose neighbourhood holds one learns nothing, and no exclusion is no mask."""
+    img, truth, segs = _scene("b")
+    near = label_pixels(truth > 0, segs, margin=math.inf)
+    yy, xx = np.mgrid[0:H, 0:W]
+    plain, none, empty, far, manual, at_joint = (OverlapOrder() for _ in range(6))
+    plain.update(img, near, segs, [(1, 2, JOINT)])
+    none.update(img, near, segs, [(1, 2, JOINT)], exclude=None)
+    empty.update(img, near, segs, [(1, 2, JOINT)], exclude=np.zeros((H, W), bool))
+    assert plain.evidence(1, 2) == none.evidence(1, 2) == empty.evidence(1, 2)
+    # a patch over link a's far end: the same evidence as those pixels labelled 0
+    patch = xx < 45
+    far.update(img, near, segs, [(1, 2, JOINT)], exclude=patch)
+    manual.update(img, np.where(patch, 0, near), segs, [(1, 2, JOINT)])
+    assert far.evidence(1, 2) == manual.evidence(1, 2)
+    assert far.evidence(1, 2) != plain.evidence(1, 2)
+    assert far.evidence(1, 2).b_pixels == plain.evidence(1, 2).b_pixels > 0  # the joint's pixels are kept
+    # a pixel within the joint's reach (twice the half-width and a pixel): nothing learnt
+    spot = (xx == int(JOINT[0]) + 20) & (yy == int(JOINT[1]))
+    at_joint.update(img, near, segs, [(1, 2, JOINT)], exclude=spot)
+    assert at_joint.evidence(1, 2) == OverlapEvidence(0.0, 0.0, 0, 0.0, 0.0, 0)
+    with pytest.raises(ValueError, match="exclude"):
+        plain.update(img, near, segs, [(1, 2, JOINT)], exclude=patch[:10])

@@ -41,7 +41,7 @@ import numpy as np
 from .frames import InputError
 
 __all__ = ["Segmentation", "Segmenter", "segment_foreground", "foreground_score", "largest_component",
-           "components"]
+           "components", "components_touching", "within_distance"]
 
 _N_FINE = 20000  # pixels of the regular subgrid used for statistics and the first fit
 _N_FIT = 3000
@@ -1140,3 +1140,22 @@ def components_touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     hit[np.unique(lab[s & (m > 0)])] = True
     hit[0] = False
     return hit[lab]
+
+
+def within_distance(mask: np.ndarray, distance: float) -> np.ndarray:
+    """``bool (H, W)``: the pixels within ``distance`` px (Euclidean, between pixel
+    centres) of a pixel of ``mask (H, W)``, the mask's own included (all False for an
+    empty mask).
+
+    Raises:
+        ValueError: ``mask`` not 2D, or ``distance`` negative or not finite.
+    """
+    m = np.asarray(mask) != 0
+    if m.ndim != 2:
+        raise ValueError(f"mask: expected shape (H, W), got {m.shape}")
+    if not (np.isfinite(distance) and distance >= 0):
+        raise ValueError(f"distance: expected a finite number >= 0, got {distance!r}")
+    if not m.any():
+        return np.zeros(m.shape, bool)
+    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return d <= distance

@@ -315,13 +315,31 @@ class OverlapOrder:
             raise ValueError(f"bins: expected an integer >= 2, got {self.bins!r}")
 
     def update(self, image: np.ndarray, labels: np.ndarray, segments: Sequence[AxisSegment],
-               joints: Sequence[tuple[int, int, np.ndarray]]) -> None:
+               joints: Sequence[tuple[int, int, np.ndarray]], *, exclude: np.ndarray | None = None) -> None:
         """Add one frame's evidence at each joint ``(a, b, point (2,))`` whose parts are
-        among ``segments``."""
+        among ``segments``.
+
+        ``exclude``: optional ``bool (H, W)``, pixels that must not enter the evidence (an
+        occluder's and its surroundings, whose colours are not the parts' shading): they
+        are taken for no part's, and a joint whose neighbourhood (:func:`relabel_front`'s:
+        twice the larger half-width and a pixel) holds one learns nothing this frame.
+        """
         by_id = {int(s.part): s for s in segments}
         pts = [np.asarray(p, float).reshape(-1)[:2] for _, _, p in joints]
+        ex = None if exclude is None else np.asarray(exclude, bool)
+        if ex is not None:
+            if ex.shape != np.shape(labels):
+                raise ValueError(f"exclude: expected the labels' shape {np.shape(labels)}, got {ex.shape}")
+            if ex.any():
+                labels = np.where(ex, 0, labels)
+                ey, ex_x = np.nonzero(ex)
+            else:
+                ex = None
         for i, (a, b, _) in enumerate(joints):
             if a not in by_id or b not in by_id:
+                continue
+            if ex is not None and float(np.hypot(ex_x - pts[i][0], ey - pts[i][1]).min()) \
+                    <= _joint_reach(by_id[a], by_id[b]):
                 continue
             others = [pts[i]] + [p for k, p in enumerate(pts) if k != i]
             ev = overlap_evidence(image, labels, by_id[a], by_id[b], others, segments=segments, bins=self.bins)
