@@ -55,3 +55,34 @@ def test_parts_hold_through_the_occlusion(occluded):
     assert len(summary["parts"]) == seq.n_links == 3
     assert len(summary["joints"]) == 2
     assert all(s["frame"] < 19 for s in summary["splits"])  # no split while it is in front
+
+
+def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
+    """Step 4's labels: a capsule's inside that the silhouette misses is labelled (away
+    from an occluder's cut only), and a silhouette pixel that no capsule reaches goes to
+    its nearest part only when no occluder is cut out (its pixels could be the occluder's)."""
+    from torch_artseg.pipeline import _frame_labels
+    from torch_artseg.segmentation.labels import AxisSegment
+
+    H, W = 80, 120
+    caps = [AxisSegment(1, np.array([15.0, 40.0]), np.array([60.0, 40.0]), 8.0),
+            AxisSegment(2, np.array([60.0, 40.0]), np.array([105.0, 40.0]), 8.0)]
+    yy, xx = np.mgrid[0:H, 0:W]
+    inside = (np.abs(yy - 40) <= 7) & (xx >= 15) & (xx <= 105)
+    visible = inside.copy()
+    missed = (yy == 46) & (xx >= 25) & (xx <= 35)  # an edge row the silhouette lost, on part 1
+    hidden = (xx >= 85) & (xx <= 95)  # behind an occluder, on part 2
+    visible &= ~missed & ~hidden
+    bump = (yy >= 48) & (yy <= 57) & (xx >= 70) & (xx <= 74)  # beyond a half-width outside part 2
+    visible |= bump
+    frame = np.zeros((H, W, 3), np.uint8)
+    near, clear = _frame_labels(frame, visible, caps, [])
+    assert (clear[missed] == 1).all() and (clear[bump] == 2).all() and (near[bump] == 0).any()
+    cut = (xx >= 77) & (xx <= 103)  # the occluder grown by a half-width
+    near_o, occ = _frame_labels(frame, visible, caps, [], cut=cut)
+    assert (occ[missed] == 1).all()  # away from the cut: filled
+    assert (occ[hidden] == 0).all()  # the occluder's pixels: no part's
+    assert (occ[bump] == near_o[bump]).all() and (occ[bump] == 0).any()  # no nearest-part rest
+    np.testing.assert_array_equal(occ[~cut], np.where(bump & (near_o == 0), 0, clear)[~cut])
+    none = _frame_labels(frame, visible, caps, [], fill=False)[1]
+    assert (none[missed] == 0).all()

@@ -12,9 +12,11 @@ frame,
 3. feeds it to :class:`~torch_artseg.segmentation.tracker.ArticulatedTracker`
    (fit, monitor, split, joints);
 4. labels the silhouette's pixels with the nearest part (:func:`~torch_artseg.segmentation.labels.label_pixels`;
-   where an occluder is cut out, only pixels near a part's capsule); where the shading
+   a capsule's inside that the silhouette misses too, and where an occluder is cut out,
+   only pixels near a part's capsule and that inside only away from the cut); where the shading
    shows that one of two joined parts is drawn over the other, the whole overlap of their
-   capsules goes to the front one (:class:`~torch_artseg.segmentation.overlap.OverlapOrder`);
+   capsules goes to the front one (:class:`~torch_artseg.segmentation.overlap.OverlapOrder`,
+   which learns from every frame, in occluded ones away from the occluder);
    writes ``labels/NNNN.png`` and ``overlay/NNNN.png``, appends the frame's rows to
    ``parts.csv`` and ``joints.csv`` and rewrites ``summary.json`` (all atomically, via
    :class:`torch_artseg.io.ResultsWriter`).
@@ -242,6 +244,48 @@ def _outlines(state: FrameState, n: int) -> list[tuple[int, np.ndarray]]:
         else:
             logger.warning("frame %d: part %d has a non-finite outline; not drawn", state.frame, part.id)
     return out
+
+
+def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
+                 pairs: Sequence[tuple[int, int, np.ndarray]], *, fill: bool = True,
+                 cut: np.ndarray | None = None, order: OverlapOrder | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's part labels (step 4 of :func:`run_sequence`).
+
+    Args:
+        frame: ``(H, W, 3)`` the image (for the overlap order's shading profiles).
+        visible: ``bool (H, W)`` the object's visible silhouette.
+        caps: the parts' capsules (:func:`~torch_artseg.segmentation.labels.capsules`).
+        pairs: ``(part_a, part_b, joint (2,))`` of each established joint.
+        fill: also label a capsule's inside that the silhouette misses (a low-contrast
+            edge it lost; default True).
+        cut: ``bool (H, W)`` or None (default): the pixels near an occluder cut out of the
+            silhouette. None: all of the silhouette is the object, and a pixel that no
+            capsule reaches (a bend the model follows only roughly) still belongs to its
+            nearest part unless it lies in a separate patch that no part reaches
+            (background taken for object). Given: only pixels near a capsule are
+            labelled, a capsule's inside only away from ``cut``, and the overlap order
+            learns away from it.
+        order: an :class:`~torch_artseg.segmentation.overlap.OverlapOrder` that learns
+            from this frame and relabels the joints whose front part it knows; None: the
+            nearest rule everywhere.
+
+    Returns:
+        ``(near, labels)``, ``uint8 (H, W)`` each: the nearest-capsule labels and the final ones.
+    """
+    near = label_pixels(visible, caps, fill=fill)
+    if cut is not None:
+        near = np.where(cut & ~visible, 0, near)
+    labels = near
+    if cut is None:
+        rest = visible & (near == 0)
+        if rest.any():
+            rest &= components_touching(visible, near > 0)
+        if rest.any():
+            labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
+    if order is not None and pairs:
+        order.update(frame, labels, caps, pairs, exclude=cut)
+        labels = order.apply(labels, visible, caps, pairs)
+    return near, labels
 
 
 def _f(t: torch.Tensor | None, i: int) -> float:
@@ -553,31 +597,14 @@ def run_sequence(
                                      occluded=merged, border=None if border is None else torch.from_numpy(border))
                 outlines = _outlines(state, outline_points)
                 caps = capsules(state.params, [p.id for p in state.parts], state.joints)
-                near = label_pixels(visible, caps, fill=masks is None and not merged)
-                labels = near
-                if not merged:
-                    # no occluder in the silhouette: all of it is the object, and a pixel
-                    # that no capsule reaches (a bend the model follows only roughly)
-                    # still belongs to its nearest part; a separate patch that no part
-                    # reaches (background taken for object) belongs to none
-                    rest = visible & (near == 0)
-                    if rest.any():
-                        rest &= components_touching(visible, near > 0)
-                    if rest.any():
-                        labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
                 joints_xy = [tuple(float(v) for v in x.detach().reshape(-1)[:2]) for _, x in state.joints]
-                if order is not None and state.joints:
-                    pairs = [(j.a, j.b, np.array(xy)) for (j, _), xy in zip(state.joints, joints_xy)]
-                    if not merged:
-                        order.update(frame, labels, caps, pairs)
-                    else:
-                        # an occluder's colours (and its shadow's, its edge's) would be taken for
-                        # a profile's: the evidence comes from the pixels farther than the widest
-                        # part's half-width from what was cut out of the silhouette
-                        wmax = max(float(c.vertex_widths().max()) for c in caps)
-                        order.update(frame, labels, caps, pairs,
-                                     exclude=within_distance((raw & ~visible) | occ.foreign, wmax))
-                    labels = order.apply(labels, visible, caps, pairs)
+                pairs = [(j.a, j.b, np.array(xy)) for (j, _), xy in zip(state.joints, joints_xy)]
+                cut = None
+                if merged and caps:
+                    # the occluder cut out of the silhouette, its edge and its shadow
+                    wmax = max(float(c.vertex_widths().max()) for c in caps)
+                    cut = within_distance((raw & ~visible) | occ.foreign, wmax)
+                near, labels = _frame_labels(frame, visible, caps, pairs, fill=masks is None, cut=cut, order=order)
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
