@@ -332,13 +332,13 @@ class OverlapOrder:
                 raise ValueError(f"exclude: expected the labels' shape {np.shape(labels)}, got {ex.shape}")
             if ex.any():
                 labels = np.where(ex, 0, labels)
-                ey, ex_x = np.nonzero(ex)
+                ex_y, ex_x = np.nonzero(ex)
             else:
                 ex = None
         for i, (a, b, _) in enumerate(joints):
             if a not in by_id or b not in by_id:
                 continue
-            if ex is not None and float(np.hypot(ex_x - pts[i][0], ey - pts[i][1]).min()) \
+            if ex is not None and float(np.hypot(ex_x - pts[i][0], ex_y - pts[i][1]).min()) \
                     <= _joint_reach(by_id[a], by_id[b]):
                 continue
             others = [pts[i]] + [p for k, p in enumerate(pts) if k != i]
