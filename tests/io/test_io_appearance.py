@@ -213,12 +213,11 @@ def test_occluder_cutting_the_object_in_two_keeps_both_pieces_visible():
 def test_a_dark_object_keeps_its_pixels_next_to_the_occluder():
     # a dark object: the shade line of the occluder's colour, run down to black, passes
     # near it; from min_shade (0.2) of the occluder's colour on, fewer of its visible pixels
-    # next to the occluder are taken for the occluder's shaded side (cone_floor=0: the
-    # growth may take the object's common colours too, so that min_shade alone decides)
+    # next to the occluder are taken for the occluder's shaded side
     lost = {}
     for ms in (0.0, 0.2):
         rng = np.random.default_rng(6)
-        det = OcclusionDetector(colours=ColourModel(min_shade=ms, cone_floor=0.0))
+        det = OcclusionDetector(colours=ColourModel(min_shade=ms))
         kw = dict(albedo=(0.12, 0.08, 0.08), bg=(0.6, 0.55, 0.75))
         for g in (0.99, 1.0, 1.01):
             frame, obj, _, _ = _scene(rng, gain=g, **kw)
@@ -258,22 +257,3 @@ def test_detector_rejects_bad_options(kw):
         OcclusionDetector(**kw)
     with pytest.raises(TypeError):
         OcclusionDetector(colours="red")
-
-
-def test_an_object_of_the_occluders_hue_keeps_its_pixels_next_to_it():
-    # a dark-green object under a green occluder: the object's own colours lie on the shade
-    # line of the occluder's; the blob's growth does not take the object's common colours
-    # (cone_floor; with 0, as until session 25, it took a band of them)
-    lost = {}
-    for floor in (0.0, 10.0):
-        rng = np.random.default_rng(7)
-        det = OcclusionDetector(colours=ColourModel(cone_floor=floor))
-        kw = dict(albedo=(0.07, 0.245, 0.105), bg=(0.55, 0.5, 0.5), occ_rgb=(0.2, 0.7, 0.3))
-        for g in (0.99, 1.0, 1.01):
-            frame, obj, _, _ = _scene(rng, gain=g, **kw)
-            det.learn(frame, obj)
-        frame, obj, occ, back = _scene(rng, occluder=(100, 60, 20, 13), **kw)
-        st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8))
-        assert st.occluded and not (st.visible & occ).any()
-        lost[floor] = int((obj & ~occ & ~st.visible).sum())
-    assert lost[10.0] < 0.5 * lost[0.0], lost

@@ -117,10 +117,7 @@ class ColourModel:
             occluder on a blue, highlighted link lay at squared distances 14-55
             (threshold 50), and was taken for the object.
         cone_floor: the squared Mahalanobis distance a pixel must exceed before the cone
-            test applies, and before a foreign blob's growth may take it (default 10.0):
-            the object's own common colours are never foreign. (Until session 25 the growth
-            took them too where they lay nearer a shade of the blob's colour: a green
-            occluder over a dark-green chain took a 2-4 px band of the chain with it.)
+            test applies (default 10.0): the object's own common colours are never foreign.
         min_shade: the darkest shade of a blob's colour that its growth takes for the
             occluder's shaded side, as a fraction of its median colour (default 0.2). With 0
             (until session 13) the shade line ran through black, and a dark object's pixels
@@ -385,7 +382,7 @@ class ColourModel:
         # Grow the blobs over the rest of the occluder: connected pixels that are foreign, or
         # whose colour lies nearer a shade of the blob's own colour (v * its median colour,
         # v >= min_shade: its shaded side may come close to the object's colour) than to the
-        # object's model and farther than cone_floor from it; as far as ``reach`` times the largest blob's equivalent radius (at
+        # object's model; as far as ``reach`` times the largest blob's equivalent radius (at
         # least ``band`` px); then one more pixel (its blend with the object or the background).
         sel = comp_px == obj
         oy, ox = ys[sel], xs[sel]
@@ -398,9 +395,6 @@ class ColourModel:
             v = np.maximum(colours @ Wmo / max(float(mo @ Wmo), 1e-12), self.min_shade)
             r = colours - v[:, None] * mo
             nearer |= np.einsum("ni,ij,nj->n", r, W, r) < d2[sel]
-        # but never over the object's own common colours: a dark object of the occluder's
-        # hue lies on the shade line too, and lost a band of pixels along the occluder
-        nearer &= d2[sel] > self.cone_floor
         grow_set = cand.copy()
         grow_set[oy[nearer], ox[nearer]] = 1
         grow_set &= in_obj
