@@ -321,8 +321,9 @@ class OverlapOrder:
 
         ``exclude``: optional ``bool (H, W)``, pixels that must not enter the evidence (an
         occluder's and its surroundings, whose colours are not the parts' shading): they
-        are taken for no part's, and a joint whose neighbourhood (:func:`relabel_front`'s:
-        twice the larger half-width and a pixel) holds one learns nothing this frame.
+        are taken for no part's, and a joint with one within twice the larger half-width
+        and a pixel of it (a disc of :func:`relabel_front`'s reach) learns nothing this
+        frame.
         """
         by_id = {int(s.part): s for s in segments}
         pts = [np.asarray(p, float).reshape(-1)[:2] for _, _, p in joints]
