@@ -402,3 +402,28 @@ def test_damping_that_is_not_positive_definite_falls_back_to_its_diagonal():
     assert float(out[2, 1, 1]) > 0 and float(out[2, 0, 0]) == 2.0
     assert float(out[3, 0, 0]) == 1.0 and float(out[3, 1, 1]) == 5.0
     assert torch.equal(_positive_definite(good.expand(3, 2, 2)), good.expand(3, 2, 2))
+
+
+def test_max_iter_zero_evaluates_the_start_only():
+    """``max_iter=0`` takes no step: the start comes back with its own energy and rms
+    (those of a one-step fit's start are not comparable, so against a fresh evaluation);
+    a negative count is refused."""
+    from torch_artseg.fitting.fit import init_from_moments
+    from torch_artseg.fitting.forces import data_energy
+    from torch_artseg.models.part import contour_u_even
+
+    p = _true_params(2, seed=25)
+    data = _contours(p, 150, sigma_rel=0.01, seed=26)
+    p0 = init_from_moments(data)
+    res = fit_part(data, init=p0, max_iter=0)
+    torch.testing.assert_close(res.params.pose.translation, p0.pose.translation, rtol=0, atol=0)
+    torch.testing.assert_close(res.params.shape.a1, p0.shape.a1, rtol=0, atol=0)
+    assert res.iterations.tolist() == [0, 0] and not bool(res.converged.any())
+    u = contour_u_even(p0.shape, 192)
+    with torch.no_grad():
+        samples = PartModel.from_params(p0)(u)
+    corr = closest_points(data, samples, search="vertex")
+    torch.testing.assert_close(res.rms, corr.sq_dist.mean(-1).sqrt(), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(res.energy, data_energy(data, samples, index=corr.index), rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="max_iter"):
+        fit_part(data, max_iter=-1)

@@ -81,7 +81,7 @@ class FitOptions:
     """Options of the fit (all keyword arguments of :func:`fit_part`).
 
     n_samples: model samples for correspondences (2D: contour points, an int; 3D: the
-    ``(nu, nv)`` latitude x longitude grid, or an int ``nu`` for ``(nu, 2 nu)``); max_iter: Euler steps per stage; rtol: convergence tolerance on
+    ``(nu, nv)`` latitude x longitude grid, or an int ``nu`` for ``(nu, 2 nu)``); max_iter: Euler steps per stage (0: the start is only evaluated); rtol: convergence tolerance on
     the relative energy decrease; robust / robust_scale: robust penalty, the
     scale relative to the part's half-width (``robust_scale * a0 a1``);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
@@ -410,6 +410,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
     if model.dim == 3 and not ((isinstance(ns, int) and ns >= 4) or (
             isinstance(ns, tuple) and len(ns) == 2 and all(isinstance(k, int) and k >= 4 for k in ns))):
         raise ValueError(f"n_samples: expected an int >= 4 or a (nu, nv) tuple of ints >= 4 for a 3D model, got {ns!r}")
+    if isinstance(options.max_iter, bool) or not isinstance(options.max_iter, int) or options.max_iter < 0:
+        raise ValueError(f"max_iter: expected an int >= 0 (0: evaluate the start only), got {options.max_iter!r}")
     if options.search not in ("segment", "vertex"):
         raise ValueError(f"search: expected 'segment' or 'vertex', got {options.search!r}")
     n_data = w.sum(-1).clamp_min(1.0)
@@ -570,7 +572,8 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
                 hist.add(int(iterations.max()), stage, de, ke, rms, opt.dt)
             if bool(opt.converged.all()):
                 break
-        converged = opt.converged & ~opt.stalled  # stopped at dt_min is not converged
+        if opt.converged is not None:  # else max_iter = 0: no step, nothing converged
+            converged = opt.converged & ~opt.stalled  # stopped at dt_min is not converged
     for p in model.parameters():
         p.requires_grad_(True)
     with torch.no_grad():
