@@ -869,3 +869,33 @@ def test_a_still_chain_bent_from_the_first_frame_keeps_its_part(angle, lengths, 
     assert float((x[-1] - x[0]).norm()) < 0.25 * hw
     rms = [float(s.rms[0]) for s in states]
     assert max(rms[1:]) <= 1.1 * rms[0]
+
+
+@pytest.mark.parametrize("check", [60, None])
+def test_an_elastic_rod_cut_by_the_image_border_stays_whole(check):
+    """A rod bending smoothly while the image border cuts its base (held-out rod seed 3,
+    its base 30 % out of the picture): the bending stiffness keeps the part under-bent
+    (about 37 degrees for 48 fitted without it), its error of fit doubles and the
+    contour's turning passes half its bend, so that all three criteria hold from frame
+    45. Fitted again without the stiffness (and without the border's points), the part
+    explains its data and its bend is smooth: no split. Without that check it splits."""
+    from torch_artseg.data import cut_at_base
+    from torch_artseg.io import points_inside_image
+
+    seq = cut_at_base(elastic_rod(seed=3, noise_sigma=4.0 / 255.0), 0.3)
+    size = (seq.frames.shape[2], seq.frames.shape[1])
+    seg, tr = Segmenter(), ArticulatedTracker(options=TrackerOptions(bend_check_iterations=check))
+    for t in range(50):
+        s = seg.segment(seq.frames[t])
+        pts = extract_contour(s.mask, score=s.score, spacing=1.5)
+        tr.step(torch.from_numpy(pts), border=torch.from_numpy(~points_inside_image(pts, size)))
+    if check is None:
+        assert tr.splits, "the check no longer matters here: the test needs another sequence"
+    else:
+        assert len(tr.parts) == 1 and not tr.splits
+
+
+def test_bend_check_iterations_is_checked():
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="bend_check_iterations"):
+            TrackerOptions(bend_check_iterations=bad)

@@ -13,7 +13,10 @@
    established joints are held by point-to-point constraints, bending costs a
    small stiffness energy;
 3. each part is monitored with the three split criteria
-   (:mod:`~torch_artseg.segmentation.criteria`);
+   (:mod:`~torch_artseg.segmentation.criteria`); before a part that meets all three
+   splits, criteria 1 and 3 are asked again of the part fitted without the bending
+   stiffness (with global deformations only, as criterion 1 is defined): a body
+   that bending explains there does not split;
 4. a part that meets all three is replaced by two parts on either side of the
    kink, initialised from its bent centreline (its fixed and relocation zones);
 5. the joint between the two new parts is located from their motions over the
@@ -58,6 +61,25 @@ class TrackerOptions:
 
     thresholds: split criteria. min_age: frames a part is tracked before it may split;
     kink_both_sides: a kink must turn the contour on both sides of the part (default True);
+    bend_check_iterations: before a part splits, it is fitted again from its parameters
+    without the bending stiffness (below) and without the image border's points, up to
+    this many Euler steps (default 60; None: no such fit); when criterion 1 fails on
+    that fit's error and criterion 3 fails with that fit's bending angle (the kink's
+    turning is under half of it), bending explains the data and the part does not split.
+    The stiffness keeps a part from absorbing a joint, but it keeps a strongly bent
+    elastic part under-bent as well: two held-out elastic rods cut by the image border
+    at their base were fitted with bends of 37-39 degrees where their data bend by
+    48-59, their errors of fit doubled and the contour's turning passed half the
+    fitted bend, and they split. Neither criterion alone tells them from joints:
+    fitted without the stiffness, a 3-link chain's first part bends over both joints,
+    whose corners then turn the contour by just half that bend, and a finger's joint
+    at 10-15 degrees is fitted about as well as its straight baseline; either part
+    fails only one of the two. A part whose baseline error is beyond
+    ``thresholds.misfit_error`` half-widths is not checked: it never fitted one body (a
+    lone part over a 3-link chain bent from its first frame has a baseline of 0.16-0.30
+    half-widths, where the rods had 0.05-0.09), so criterion 1 cannot tell there (on
+    such chains the check held off splits that the chains needed). The fit runs only in
+    the frames where a part would split.
     joint_clearance: no split at a kink within this many half-widths (along the axis) of
     one of the part's joints (None, the default: no such rule; 3.5 stopped a spurious split
     on one synthetic chain but also the real second split of short-linked fingers);
@@ -206,6 +228,7 @@ class TrackerOptions:
     min_age: int = 3
     kink_frames: int = 2
     kink_both_sides: bool = True
+    bend_check_iterations: int | None = 60
     joint_clearance: float | None = None
     measure_free_ends: bool = True
     baseline_frames: int = 3
@@ -255,6 +278,9 @@ class TrackerOptions:
     def __post_init__(self) -> None:
         if isinstance(self.kink_frames, bool) or not isinstance(self.kink_frames, int) or self.kink_frames < 1:
             raise ValueError(f"kink_frames: expected an integer >= 1, got {self.kink_frames!r}")
+        v = self.bend_check_iterations
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"bend_check_iterations: expected None or an integer >= 1, got {v!r}")
         for name in ("shape_frames", "section_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -1060,10 +1086,47 @@ class ArticulatedTracker:
                     and self._near_joint(part, rep.kink_y, o.joint_clearance * hw)):
                 continue  # taken for the known joint's corner
             if rep.split and persistent and (best is None or rep.turning > best[1].turning):
+                if self._bending_explains(part, points, weights[i], rep, hw, near if math.isfinite(ky) else None):
+                    continue  # a smoothly bending body, under-bent by the stiffness
                 best = (i, rep)
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    def _bending_explains(self, part: Part, points: Tensor, weights: Tensor, report: CriteriaReport,
+                          half_width: float, near: Tensor | None) -> bool:
+        """Whether ``part``'s data (``points (N, 2)``, its force ``weights (N,)``) are those
+        of a smoothly bending body: fitted again from its parameters without the bending
+        stiffness (``TrackerOptions.bend_check_iterations`` steps), the error of fit meets
+        criterion 1's bound and the bend puts ``report.turning`` under criterion 3's
+        threshold. False for a part whose baseline error is beyond
+        ``thresholds.misfit_error`` half-widths: criterion 1 cannot tell there.
+        ``near``: optional ``(N,)`` bool, the data around the kink, whose rms counts as
+        well (as in the monitor)."""
+        o = self.options
+        th = o.thresholds
+        if o.bend_check_iterations is None:
+            return False
+        if th.misfit_error is not None and report.baseline > th.misfit_error * half_width:
+            return False  # its baseline is a misfit already: it never fitted one body
+        if self._border is not None:
+            weights = weights.masked_fill(self._border, 0.0)
+        with torch.enable_grad():
+            model = PartModel.from_params(part.params, n_nodes=None, max_squareness=o.max_squareness)
+            model.set_zone_margin(self._zone_margins([part.id], part.params))
+            u_s = contour_u_even(part.params.shape, o.n_samples)
+            fopts = FitOptions(n_samples=o.n_samples, max_iter=o.bend_check_iterations, rtol=o.fit_rtol,
+                               robust="cauchy", robust_scale=o.robust_scale)
+            fit_model(model, points.unsqueeze(0), weights=weights.unsqueeze(0), options=fopts, samples_u=u_s)
+        with torch.no_grad():
+            d2 = closest_points(points.unsqueeze(0), model(u_s), search="vertex").sq_dist[0]
+            rms = float(torch.sqrt((weights * d2).sum() / weights.sum().clamp_min(1e-12)))
+            if near is not None and int(near.sum()) >= 4:
+                rms = max(rms, float(d2[near].mean().sqrt()))
+            g = model.params.deformation
+            theta = float(g.b0[0] * (g.b2[0] - g.b1[0]))
+        error = rms > th.error_ratio * report.baseline + th.error_margin * half_width
+        return not error and report.turning < kink_threshold(theta, th)
 
     def _joint_corners(self, part: Part, points: Tensor) -> Tensor:
         """``(N,)`` bool: the data around the joints of ``part``, whose corners are not new kinks.
