@@ -60,7 +60,8 @@ def test_parts_hold_through_the_occlusion(occluded):
 def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
     """Step 4's labels: a capsule's inside that the silhouette misses is labelled (away
     from an occluder's cut only), and a silhouette pixel that no capsule reaches goes to
-    its nearest part only when no occluder is cut out (its pixels could be the occluder's)."""
+    its nearest part, when an occluder is cut out only away from that cut (there its
+    pixels could be the occluder's)."""
     from torch_artseg.pipeline import _frame_labels
     from torch_artseg.segmentation.labels import AxisSegment
 
@@ -75,14 +76,18 @@ def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
     visible &= ~missed & ~hidden
     bump = (yy >= 48) & (yy <= 57) & (xx >= 70) & (xx <= 74)  # beyond a half-width outside part 2
     visible |= bump
+    bump_cut = (yy >= 48) & (yy <= 57) & (xx >= 98) & (xx <= 102)  # the same, within the cut below
+    visible |= bump_cut
     frame = np.zeros((H, W, 3), np.uint8)
     near, clear = _frame_labels(frame, visible, caps, [])
     assert (clear[missed] == 1).all() and (clear[bump] == 2).all() and (near[bump] == 0).any()
+    assert (clear[bump_cut] == 2).all() and (near[bump_cut] == 0).any()
     cut = (xx >= 77) & (xx <= 103)  # the occluder grown by a half-width
     near_o, occ = _frame_labels(frame, visible, caps, [], cut=cut)
     assert (occ[missed] == 1).all()  # away from the cut: filled
     assert (occ[hidden] == 0).all()  # the occluder's pixels: no part's
-    assert (occ[bump] == near_o[bump]).all() and (occ[bump] == 0).any()  # no nearest-part rest
-    np.testing.assert_array_equal(occ[~cut], np.where(bump & (near_o == 0), 0, clear)[~cut])
+    assert (occ[bump] == 2).all()  # away from the cut: its nearest part
+    assert (occ[bump_cut] == near_o[bump_cut]).all() and (occ[bump_cut] == 0).any()  # in it: none
+    np.testing.assert_array_equal(occ[~cut], clear[~cut])
     none = _frame_labels(frame, visible, caps, [], fill=False)[1]
     assert (none[missed] == 0).all()

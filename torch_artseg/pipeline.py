@@ -262,9 +262,9 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
             silhouette. None: all of the silhouette is the object, and a pixel that no
             capsule reaches (a bend the model follows only roughly) still belongs to its
             nearest part unless it lies in a separate patch that no part reaches
-            (background taken for object). Given: only pixels near a capsule are
-            labelled, a capsule's inside only away from ``cut``, and the overlap order
-            learns away from it.
+            (background taken for object). Given: that rule and a capsule's inside
+            apply only away from ``cut`` (near it only pixels near a capsule are
+            labelled), and the overlap order learns away from it.
         order: an :class:`~torch_artseg.segmentation.overlap.OverlapOrder` that learns
             from this frame and relabels the joints whose front part it knows; None: the
             nearest rule everywhere.
@@ -276,12 +276,13 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
     if cut is not None:
         near = np.where(cut & ~visible, 0, near)
     labels = near
-    if cut is None:
-        rest = visible & (near == 0)
-        if rest.any():
-            rest &= components_touching(visible, near > 0)
-        if rest.any():
-            labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
+    rest = visible & (near == 0)
+    if cut is not None:
+        rest &= ~cut
+    if rest.any():
+        rest &= components_touching(visible, near > 0)
+    if rest.any():
+        labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
     if order is not None and pairs:
         order.update(frame, labels, caps, pairs, exclude=cut)
         labels = order.apply(labels, visible, caps, pairs)
