@@ -899,3 +899,33 @@ def test_bend_check_iterations_is_checked():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="bend_check_iterations"):
             TrackerOptions(bend_check_iterations=bad)
+
+
+def test_bend_check_skips_a_part_whose_baseline_is_a_misfit(monkeypatch):
+    """The check before a split fits nothing for a part whose baseline error is beyond
+    ``thresholds.misfit_error`` half-widths (it never fitted one body), nor with the
+    option off; otherwise it fits the part again and answers from that fit."""
+    from torch_artseg.segmentation import tracker as T
+    from torch_artseg.segmentation.criteria import CriteriaReport
+
+    seq = elastic_rod(seed=0)  # straight for its first frames
+    tr, _ = _run(seq, 6)
+    part = tr.parts[0]
+    seg = Segmenter()
+    pts = torch.from_numpy(extract_contour(seg.segment(seq.frames[5]).mask, spacing=1.5))
+    w = torch.ones(pts.shape[0], dtype=torch.float64)
+    hw = float(part.params.half_width()[0])
+    fits = []
+    orig = T.fit_model
+    monkeypatch.setattr(T, "fit_model", lambda *a, **k: fits.append(1) or orig(*a, **k))
+
+    def report(baseline, turning=0.1):
+        return CriteriaReport(True, True, True, True, 2.0 * baseline, baseline, 0.5, 0.01, turning, 0.0)
+
+    assert not tr._bending_explains(part, pts, w, report(0.2 * hw), hw, None) and not fits
+    # a straight rod's own frame and a good fit's baseline: the fit runs and explains it
+    # (a turning under the kink floor), unless the turning is a kink for its bend
+    assert tr._bending_explains(part, pts, w, report(0.1 * hw), hw, None) and len(fits) == 1
+    assert not tr._bending_explains(part, pts, w, report(0.1 * hw, turning=0.4), hw, None) and len(fits) == 2
+    tr.options = TrackerOptions(bend_check_iterations=None)
+    assert not tr._bending_explains(part, pts, w, report(0.1 * hw), hw, None) and len(fits) == 2
