@@ -421,6 +421,16 @@ def _chi2_1(prob: float) -> float:
     return float(chi2_quantile(prob, 1, dtype=torch.float64))
 
 
+def _with_kink_rms(rms: float, sq_dist: Tensor, near: Tensor) -> float:
+    """Criterion 1's error of fit: ``rms``, or the rms of the data ``near`` the kink
+    (``(N,)`` bool; their squared distances among ``sq_dist (N,)``) when larger and they
+    are at least 4: on a long part a kink raises the residuals of a few data, hardly the
+    whole part's rms."""
+    if int(near.sum()) >= 4:
+        return max(rms, float(sq_dist[near].mean().sqrt()))
+    return rms
+
+
 def _extrapolate(cur: PartParams, prev: PartParams | None, damping: float) -> PartParams:
     """Damped constant-velocity prediction of the pose (shape and bending are kept)."""
     if prev is None:
@@ -601,8 +611,7 @@ class ArticulatedTracker:
         model.set_zone_margin(self._zone_margins(ids, init))
         if u_s is None:
             u_s = contour_u_even(init.shape, o.n_samples)
-        fopts = FitOptions(n_samples=o.n_samples, max_iter=o.iterations, rtol=o.fit_rtol, robust="cauchy",
-                           robust_scale=o.robust_scale)
+        fopts = self._fit_options(o.iterations)
         # a new part's shape may adapt during its first frames, then is held (rigid parts): its
         # cross-section (half-width, squareness, tapering) for section_frames, the rest
         # (its length) for shape_frames
@@ -636,6 +645,12 @@ class ArticulatedTracker:
         if o.section_guard is not None and self._guard_sections(ids, rms):
             return self._fit(points, init, ids, accept, occluded=occluded, u_s=u_s)
         return model, weights, rms
+
+    def _fit_options(self, max_iter: int) -> FitOptions:
+        """The options of the tracker's fits, with at most ``max_iter`` Euler steps."""
+        o = self.options
+        return FitOptions(n_samples=o.n_samples, max_iter=max_iter, rtol=o.fit_rtol, robust="cauchy",
+                          robust_scale=o.robust_scale)
 
     def _data_weights(self, points: Tensor, model: PartModel, ids: list[int], u_s: Tensor,
                       accept: Tensor | None, held: Tensor) -> Tensor:
@@ -1073,8 +1088,7 @@ class ArticulatedTracker:
             rms = part.rms_history[-1]
             if math.isfinite(ky):
                 near = (wi >= 0.5) & ((my - ky).abs() <= (o.thresholds.kink_window + 1.0) * hw)
-                if int(near.sum()) >= 4:
-                    rms = max(rms, float(corr.sq_dist[i][near].mean().sqrt()))
+                rms = _with_kink_rms(rms, corr.sq_dist[i], near)
             rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
                                  thresholds=o.thresholds, misfit_bend=not occluded)
@@ -1115,18 +1129,19 @@ class ArticulatedTracker:
             model = PartModel.from_params(part.params, n_nodes=None, max_squareness=o.max_squareness)
             model.set_zone_margin(self._zone_margins([part.id], part.params))
             u_s = contour_u_even(part.params.shape, o.n_samples)
-            fopts = FitOptions(n_samples=o.n_samples, max_iter=o.bend_check_iterations, rtol=o.fit_rtol,
-                               robust="cauchy", robust_scale=o.robust_scale)
-            fit_model(model, points.unsqueeze(0), weights=weights.unsqueeze(0), options=fopts, samples_u=u_s)
+            fit_model(model, points.unsqueeze(0), weights=weights.unsqueeze(0),
+                      options=self._fit_options(o.bend_check_iterations), samples_u=u_s)
         with torch.no_grad():
             d2 = closest_points(points.unsqueeze(0), model(u_s), search="vertex").sq_dist[0]
             rms = float(torch.sqrt((weights * d2).sum() / weights.sum().clamp_min(1e-12)))
-            if near is not None and int(near.sum()) >= 4:
-                rms = max(rms, float(d2[near].mean().sqrt()))
+            if near is not None:
+                rms = _with_kink_rms(rms, d2, near)
             g = model.params.deformation
             theta = float(g.b0[0] * (g.b2[0] - g.b1[0]))
-        error = rms > th.error_ratio * report.baseline + th.error_margin * half_width
-        return not error and report.turning < kink_threshold(theta, th)
+        # criteria 1 and 3 of that fit (its bend alone: no rate, no misfit stand-in)
+        free = evaluate_split(rms=rms, baseline=report.baseline, theta_history=[theta], half_width=half_width,
+                              turning=report.turning, kink_y=report.kink_y, thresholds=th, misfit_bend=False)
+        return not free.error and not free.kink
 
     def _joint_corners(self, part: Part, points: Tensor) -> Tensor:
         """``(N,)`` bool: the data around the joints of ``part``, whose corners are not new kinks.
