@@ -12,8 +12,8 @@ frame,
 3. feeds it to :class:`~torch_artseg.segmentation.tracker.ArticulatedTracker`
    (fit, monitor, split, joints);
 4. labels the silhouette's pixels with the nearest part (:func:`~torch_artseg.segmentation.labels.label_pixels`;
-   a capsule's inside that the silhouette misses too, and where an occluder is cut out,
-   only pixels near a part's capsule and that inside only away from the cut); where the shading
+   a capsule's inside that the silhouette misses too; where an occluder is cut out, near
+   the cut only pixels near a part's capsule); where the shading
    shows that one of two joined parts is drawn over the other, the whole overlap of their
    capsules goes to the front one (:class:`~torch_artseg.segmentation.overlap.OverlapOrder`,
    which learns from every frame, in occluded ones away from the occluder);
