@@ -49,7 +49,9 @@ MARGIN = 10.0
 
 
 def motion(family: str, n_joints: int, rng: np.random.Generator) -> dict:
-    """Joint angles ``(T, n_joints)``, base shift ``(T, 2)`` and base rotation ``(T,)``."""
+    """Joint angles ``(T, n_joints)``, base shift ``(T, 2)`` and base rotation ``(T,)`` of
+    ``family``'s motion; a name not in :data:`FAMILIES` (e.g. ``"monotonic"``) gives the
+    presets' motion (straight for 5-15 frames, then each joint bends once by 40-80 degrees)."""
     s = int(rng.integers(5, 16))
     q = np.zeros((T, n_joints))
     shift = np.zeros((T, 2))

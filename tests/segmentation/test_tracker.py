@@ -822,6 +822,32 @@ def test_a_chain_bending_into_a_z_splits(misfit):
         assert max(err) < 2.0
 
 
+def test_a_long_z_whose_bending_zone_misses_both_joints_splits_in_time():
+    """A 3-link chain of long thin links (100 px, radius 7) bending into a Z (-32 and +48
+    degrees): the lone part's one bend cancels and its bending zone settles near an end,
+    away from both joints, where criterion 3 found no kink while its error of fit grew to
+    half a half-width and more; it split 10 frames after the bend reached 15 degrees. Once
+    the error of fit is far beyond the baseline (``misfit_error``) the kink is looked for
+    along the whole part: it splits within the 8 frames asked for, at a joint."""
+    T = 40
+    q = np.stack([np.radians(-41) * _ramp(T, 16, 33), np.radians(61) * _ramp(T, 18, 30)], -1)
+    seq = render_chain(lengths=[100.0, 100.0, 100.0], radii=[7.0, 7.0, 7.0], joint_angles=q,
+                       base_xy=(23.0, 205.0), base_angle=-0.57, seed=1)
+    bend = int(seq.bend_frame(math.radians(15.0)).min())
+    seg, tr = Segmenter(), ArticulatedTracker()
+    split = None
+    for t in range(T):
+        s = seg.segment(seq.frames[t])
+        tr.step(torch.from_numpy(extract_contour(s.mask, score=s.score, spacing=1.5)))
+        if len(tr.parts) > 1:
+            split = t
+            break
+    assert split is not None and split <= bend + 8
+    # split at a joint: one part over one link, the other over two (round ends included)
+    lengths = sorted(2 * float(p.params.half_length()[0]) for p in tr.parts)
+    assert lengths[0] == pytest.approx(107.0, abs=15.0) and lengths[1] == pytest.approx(207.0, abs=20.0)
+
+
 def test_fit_rtol_is_the_fits_tolerance(monkeypatch):
     """The tracker's fits use ``fit_rtol`` as their convergence tolerance: a looser one
     stops them in fewer steps (the first frames of an arm)."""

@@ -421,6 +421,13 @@ def _chi2_1(prob: float) -> float:
     return float(chi2_quantile(prob, 1, dtype=torch.float64))
 
 
+def _misfit(rms: float, baseline: float, half_width: float, thresholds: SplitThresholds) -> bool:
+    """Whether an error of fit ``rms`` is far beyond the ``baseline``
+    (``SplitThresholds.misfit_error``; False when that is None)."""
+    th = thresholds
+    return th.misfit_error is not None and rms > th.misfit_ratio * baseline + th.misfit_error * half_width
+
+
 def _with_kink_rms(rms: float, sq_dist: Tensor, near: Tensor) -> float:
     """Criterion 1's error of fit: ``rms``, or the rms of the data ``near`` the kink
     (``(N,)`` bool; their squared distances among ``sq_dist (N,)``) when larger and they
@@ -1080,16 +1087,22 @@ class ArticulatedTracker:
             if gap is not None:
                 wi = wi.masked_fill(gap(o.thresholds.kink_window * hw), 0.0)
             wi = wi.masked_fill(self._joint_corners(part, points), 0.0)
-            prof = kink_profile(points, my, b1=float(p.deformation.b1[0]), b2=float(p.deformation.b2[0]),
+            rms = part.rms_history[-1]
+            baseline = part.baseline(o.baseline_frames)
+            b1, b2 = float(p.deformation.b1[0]), float(p.deformation.b2[0])
+            if not occluded and _misfit(rms, baseline, hw, o.thresholds):
+                # a part over bends of opposite signs (a Z) fits them with one that cancels,
+                # its bending zone anywhere: the kink is looked for along the whole part
+                b1, b2 = -hl, hl
+            prof = kink_profile(points, my, b1=b1, b2=b2,
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
             turning, ky = strongest_kink(prof, my)
             # criterion 1 looks at the error of fit where the kink is as well: on a long
             # part a kink raises the residuals of a few data, hardly the whole part's rms
-            rms = part.rms_history[-1]
             if math.isfinite(ky):
                 near = (wi >= 0.5) & ((my - ky).abs() <= (o.thresholds.kink_window + 1.0) * hw)
                 rms = _with_kink_rms(rms, corr.sq_dist[i], near)
-            rep = evaluate_split(rms=rms, baseline=part.baseline(o.baseline_frames),
+            rep = evaluate_split(rms=rms, baseline=baseline,
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
                                  thresholds=o.thresholds, misfit_bend=not occluded)
             part.report = rep

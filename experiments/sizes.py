@@ -1,0 +1,114 @@
+"""Generalisation check on link sizes at the corners of the specified range.
+
+The generators of :mod:`torch_artseg.data` draw link lengths of 50-100 px and radii of
+7-15 px at random, so the corners of that range (short and wide, long and thin, a long
+wide link next to a short thin one) are rare. This script draws 2- and 3-link chains
+whose links all take such sizes (:data:`CONFIGS`; the 2-link chains take the first two
+links), in the presets' motion (straight for 5-15 frames, then each joint bends once by
+40-80 degrees, random signs, staggered onsets), each rendered by the project's renderer
+(a random scene) and by the second renderer of ``other_renderer.py`` (a style cycling
+with the seed and the link count), and measures them as ``decomposition.py`` does (part
+count, joint errors, labels over the last quarter, split delays).
+
+Writes ``experiments/out/sizes.csv``; ``--configs`` and ``--seeds`` choose the runs,
+``--renderer own|other|both`` (default both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from decomposition import write_rows  # noqa: E402
+from motions import MARGIN, motion  # noqa: E402
+from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
+
+from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
+from torch_artseg.data.synthetic import _place, _random_scene, _segments_clear  # noqa: E402
+
+#: Link sizes per configuration: (length, radius at the link's base, radius at its tip), px.
+CONFIGS = {
+    "short_wide": [(50, 15, 15)] * 3,
+    "long_thin": [(100, 7, 7)] * 3,
+    "short_thin": [(50, 7, 7)] * 3,
+    "long_wide": [(95, 15, 15)] * 3,
+    "longwide_shortthin": [(100, 15, 15), (50, 7, 7), (50, 7, 7)],
+    "shortthin_longwide": [(50, 7, 7), (100, 15, 15), (90, 15, 15)],
+    "taper": [(80, 15, 11), (65, 11, 8), (50, 8, 7)],
+}
+#: The second renderer's styles, cycled with ``seed + n_links``.
+OTHER_STYLES = ("soft_shadow_jpeg", "grazing_shadow", "colour_specular", "grazing_texture_jpeg")
+
+
+def make_sequence(config: str, n_links: int, seed: int):
+    """A chain of ``n_links`` with ``config``'s link sizes in the presets' kind of motion,
+    rendered by the project's renderer; None when no placement inside the image is found."""
+    rng = np.random.default_rng(7000 + 10 * seed + n_links)
+    spec = CONFIGS[config][:n_links]
+    lengths = np.array([s[0] for s in spec], dtype=np.float64)
+    radii = np.array([[s[1], s[2]] for s in spec], dtype=np.float64)
+    W, H = 320, 240
+    for _ in range(2000):
+        m = motion("monotonic", n_links - 1, rng)  # no family's change: the presets' bends
+        theta0 = rng.uniform(0, 2 * math.pi)
+        local = chain_vertices(lengths, m["q"], m["shift"], theta0 + m["rot"])
+        if not _segments_clear(local, radii):
+            continue
+        vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
+        off = _place(local, vr, W, H, rng, MARGIN)
+        if off is None:
+            continue
+        scene = _random_scene(rng)
+        seq = render_chain(lengths=lengths, radii=radii, joint_angles=m["q"], base_xy=m["shift"] + off,
+                           base_angle=theta0 + m["rot"], image_size=(W, H), object_rgb=scene["object_rgb"],
+                           background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
+                           blur_sigma=scene["blur_sigma"], gain_jitter=scene["gain_jitter"], seed=rng,
+                           name=f"{config}_{n_links}link")
+        seq.info.update(straight_frames=m["straight"])
+        return seq
+    return None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="experiments/out/sizes")
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--renderer", choices=("own", "other", "both"), default="both")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    configs = choices(ap, "--configs", args.configs, CONFIGS)
+    torch.set_num_threads(args.threads)
+    root = Path(args.out)
+    rows = []
+    for config in configs:
+        for s in (int(x) for x in args.seeds.split(",")):
+            for n_links in (2, 3):
+                seq = make_sequence(config, n_links, s)
+                if seq is None:
+                    print(f"{config}_{n_links}_s{s}: no placement inside the image, skipped", flush=True)
+                    continue
+                runs = []
+                if args.renderer in ("own", "both"):
+                    runs.append(("own", seq.frames, None))
+                if args.renderer in ("other", "both"):
+                    style = OTHER_STYLES[(s + n_links) % len(OTHER_STYLES)]
+                    frames, labels, _ = render(seq, np.random.default_rng(600 + s), STYLES[style])
+                    runs.append((style, frames, labels))
+                for tag, frames, labels in runs:
+                    row, _ = run_frames(f"{config}_{n_links}_s{s}_{tag}", seq, frames, root, labels)
+                    rows.append(row)
+                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    path = Path("experiments/out/sizes.csv") if args.out == ap.get_default("out") else root / "sizes.csv"
+    write_rows(rows, path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
