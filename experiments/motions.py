@@ -111,28 +111,35 @@ def make_sequence(family: str, n_links: int, seed: int):
     """A chain of ``n_links`` in ``family``'s motion, rendered by the project's renderer
     (a :class:`~torch_artseg.data.SyntheticSequence` with its ground truth)."""
     rng = np.random.default_rng(9000 + 100 * FAMILIES.index(family) + 10 * seed + n_links)
-    W, H = 320, 240
     for _ in range(500):
         lengths = rng.uniform(50.0, 100.0, size=n_links)
         radii = np.repeat(rng.uniform(7.0, 15.0, size=(n_links, 1)), 2, axis=1)
-        m = motion(family, n_links - 1, rng)
-        theta0 = rng.uniform(0, 2 * math.pi)
-        local = chain_vertices(lengths, m["q"], m["shift"], theta0 + m["rot"])
-        if not _segments_clear(local, radii):
-            continue
-        vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
-        off = _place(local, vr, W, H, rng, MARGIN)
-        if off is None:
-            continue
-        scene = _random_scene(rng)
-        seq = render_chain(lengths=lengths, radii=radii, joint_angles=m["q"], base_xy=m["shift"] + off,
-                           base_angle=theta0 + m["rot"], image_size=(W, H), object_rgb=scene["object_rgb"],
-                           background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
-                           blur_sigma=scene["blur_sigma"], gain_jitter=scene["gain_jitter"], seed=rng,
-                           name=f"{family}_{n_links}link")
-        seq.info.update(straight_frames=m["straight"])
-        return seq
+        seq = place_and_render(lengths, radii, motion(family, n_links - 1, rng), rng, f"{family}_{n_links}link")
+        if seq is not None:
+            return seq
     raise RuntimeError(f"{family}: no placement found for seed {seed}")
+
+
+def place_and_render(lengths: np.ndarray, radii: np.ndarray, m: dict, rng: np.random.Generator, name: str):
+    """The chain ``lengths (K,)``, ``radii (K, 2)`` in motion ``m`` (of :func:`motion`) at a
+    random heading and place inside a 320x240 image, rendered by the project's renderer in a
+    random scene; None when its links touch or no place fits it."""
+    W, H = 320, 240
+    theta0 = rng.uniform(0, 2 * math.pi)
+    local = chain_vertices(lengths, m["q"], m["shift"], theta0 + m["rot"])
+    if not _segments_clear(local, radii):
+        return None
+    vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
+    off = _place(local, vr, W, H, rng, MARGIN)
+    if off is None:
+        return None
+    scene = _random_scene(rng)
+    seq = render_chain(lengths=lengths, radii=radii, joint_angles=m["q"], base_xy=m["shift"] + off,
+                       base_angle=theta0 + m["rot"], image_size=(W, H), object_rgb=scene["object_rgb"],
+                       background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
+                       blur_sigma=scene["blur_sigma"], gain_jitter=scene["gain_jitter"], seed=rng, name=name)
+    seq.info.update(straight_frames=m["straight"])
+    return seq
 
 
 def main(argv=None) -> int:

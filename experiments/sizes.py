@@ -17,7 +17,6 @@ Writes ``experiments/out/sizes.csv``; ``--configs`` and ``--seeds`` choose the r
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -26,11 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decomposition import write_rows  # noqa: E402
-from motions import MARGIN, motion  # noqa: E402
+from motions import motion, place_and_render  # noqa: E402
 from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
 
-from torch_artseg.data import chain_vertices, render_chain  # noqa: E402
-from torch_artseg.data.synthetic import _place, _random_scene, _segments_clear  # noqa: E402
 
 #: Link sizes per configuration: (length, radius at the link's base, radius at its tip), px.
 CONFIGS = {
@@ -53,25 +50,11 @@ def make_sequence(config: str, n_links: int, seed: int):
     spec = CONFIGS[config][:n_links]
     lengths = np.array([s[0] for s in spec], dtype=np.float64)
     radii = np.array([[s[1], s[2]] for s in spec], dtype=np.float64)
-    W, H = 320, 240
     for _ in range(2000):
         m = motion("monotonic", n_links - 1, rng)  # no family's change: the presets' bends
-        theta0 = rng.uniform(0, 2 * math.pi)
-        local = chain_vertices(lengths, m["q"], m["shift"], theta0 + m["rot"])
-        if not _segments_clear(local, radii):
-            continue
-        vr = np.maximum(np.concatenate([radii[:, 0], [0.0]]), np.concatenate([[0.0], radii[:, 1]]))
-        off = _place(local, vr, W, H, rng, MARGIN)
-        if off is None:
-            continue
-        scene = _random_scene(rng)
-        seq = render_chain(lengths=lengths, radii=radii, joint_angles=m["q"], base_xy=m["shift"] + off,
-                           base_angle=theta0 + m["rot"], image_size=(W, H), object_rgb=scene["object_rgb"],
-                           background=scene["background"], lighting=scene["lighting"], shadow=scene["shadow"],
-                           blur_sigma=scene["blur_sigma"], gain_jitter=scene["gain_jitter"], seed=rng,
-                           name=f"{config}_{n_links}link")
-        seq.info.update(straight_frames=m["straight"])
-        return seq
+        seq = place_and_render(lengths, radii, m, rng, f"{config}_{n_links}link")
+        if seq is not None:
+            return seq
     return None
 
 
