@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torch_artseg.segmentation.criteria import (SplitThresholds, contour_turning, evaluate_split,
+from torch_artseg.segmentation.criteria import (SplitThresholds, contour_turning, evaluate_split, is_misfit,
                                                 kink_profile, kink_strength)
 
 
@@ -79,6 +79,14 @@ def test_a_misfit_far_beyond_the_baseline_stands_for_the_bend():
     assert not evaluate_split(**{**z, "rms": 1.9}).split
     assert evaluate_split(**{**z, "rms": 2.0}).split
     assert not evaluate_split(**{**z, "turning": 0.1}).split
+
+
+def test_is_misfit_is_the_bound_criterion_2_uses():
+    """``rms > misfit_ratio * baseline + misfit_error * half_width`` (2 * 0.22 + 0.15 * 10 =
+    1.94 px), never with misfit_error None."""
+    assert is_misfit(2.0, 0.22, 10.0) and not is_misfit(1.9, 0.22, 10.0)
+    assert is_misfit(1.0, 0.22, 10.0, SplitThresholds(misfit_error=0.05))
+    assert not is_misfit(100.0, 0.22, 10.0, SplitThresholds(misfit_error=None))
 
 
 def test_turning_rejects_bad_input():

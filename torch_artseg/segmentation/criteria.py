@@ -28,7 +28,7 @@ from torch import Tensor
 from .._checks import check_floating, check_shape
 
 __all__ = ["SplitThresholds", "CriteriaReport", "contour_turning", "kink_profile", "kink_strength", "strongest_kink",
-           "kink_threshold", "evaluate_split"]
+           "kink_threshold", "is_misfit", "evaluate_split"]
 
 
 @dataclass(frozen=True)
@@ -191,6 +191,14 @@ def kink_threshold(theta: float, thresholds: SplitThresholds = SplitThresholds()
     return max(thresholds.kink_min, thresholds.kink_fraction * abs(theta))
 
 
+def is_misfit(rms: float, baseline: float, half_width: float, thresholds: SplitThresholds = SplitThresholds()) -> bool:
+    """Whether an error of fit ``rms`` is far beyond its ``baseline``:
+    ``rms > misfit_ratio * baseline + misfit_error * half_width`` (False when
+    ``thresholds.misfit_error`` is None); see :class:`SplitThresholds`."""
+    th = thresholds
+    return th.misfit_error is not None and rms > th.misfit_ratio * baseline + th.misfit_error * half_width
+
+
 def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,
                    turning: float, kink_y: float, thresholds: SplitThresholds = SplitThresholds(),
                    misfit_bend: bool = True) -> CriteriaReport:
@@ -214,8 +222,8 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
     hist = list(theta_history)[-(th.rate_window + 1):]
     rate = (abs(hist[-1] - hist[0]) / (len(hist) - 1)) if len(hist) >= 2 else 0.0
     bend = abs(theta) >= th.bend_angle and rate >= th.bend_rate
-    if not bend and misfit_bend and th.misfit_error is not None:
-        bend = rms > th.misfit_ratio * baseline + th.misfit_error * half_width
+    if not bend and misfit_bend:
+        bend = is_misfit(rms, baseline, half_width, th)
     kink = turning >= kink_threshold(theta, th)
     return CriteriaReport(bool(err), bool(bend), bool(kink), bool(err and bend and kink), float(rms),
                           float(baseline), theta, float(rate), float(turning), float(kink_y))

@@ -49,7 +49,8 @@ from ..models.part import (GlobalDeformation, PartModel, PartParams, Pose, Shape
                            part_points)
 from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_update
 from ..tracking.gating import chi2_quantile
-from .criteria import CriteriaReport, SplitThresholds, evaluate_split, kink_profile, kink_threshold, strongest_kink
+from .criteria import (CriteriaReport, SplitThresholds, evaluate_split, kink_profile, kink_threshold, is_misfit,
+                       strongest_kink)
 from .joints import JointEstimate, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
@@ -419,13 +420,6 @@ class FrameState(NamedTuple):
 def _chi2_1(prob: float) -> float:
     """Chi-square quantile with one degree of freedom (cached: the same every frame)."""
     return float(chi2_quantile(prob, 1, dtype=torch.float64))
-
-
-def _misfit(rms: float, baseline: float, half_width: float, thresholds: SplitThresholds) -> bool:
-    """Whether an error of fit ``rms`` is far beyond the ``baseline``
-    (``SplitThresholds.misfit_error``; False when that is None)."""
-    th = thresholds
-    return th.misfit_error is not None and rms > th.misfit_ratio * baseline + th.misfit_error * half_width
 
 
 def _with_kink_rms(rms: float, sq_dist: Tensor, near: Tensor) -> float:
@@ -1090,7 +1084,7 @@ class ArticulatedTracker:
             rms = part.rms_history[-1]
             baseline = part.baseline(o.baseline_frames)
             b1, b2 = float(p.deformation.b1[0]), float(p.deformation.b2[0])
-            if not occluded and _misfit(rms, baseline, hw, o.thresholds):
+            if not occluded and is_misfit(rms, baseline, hw, o.thresholds):
                 # a part over bends of opposite signs (a Z) fits them with one that cancels,
                 # its bending zone anywhere: the kink is looked for along the whole part
                 b1, b2 = -hl, hl
