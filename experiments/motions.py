@@ -142,6 +142,34 @@ def place_and_render(lengths: np.ndarray, radii: np.ndarray, m: dict, rng: np.ra
     return seq
 
 
+def run_chains(names, seeds, make, style, *, renderer: str, root: Path, noise_seed: int) -> list[dict]:
+    """Run the pipeline on each chain ``make(name, n_links, seed)`` (2 and 3 links, for
+    each name and seed; None: skipped, with a line saying so) as drawn by the project's
+    renderer (``renderer`` "own" or "both") and by the second one (``"other"`` or
+    ``"both"``) in style ``style(seed, n_links)``, its noise drawn from ``noise_seed +
+    seed``; prints and returns the metrics rows (``run_frames``)."""
+    rows = []
+    for name in names:
+        for s in seeds:
+            for n_links in (2, 3):
+                seq = make(name, n_links, s)
+                if seq is None:
+                    print(f"{name}_{n_links}_s{s}: no placement inside the image, skipped", flush=True)
+                    continue
+                runs = []
+                if renderer in ("own", "both"):
+                    runs.append(("own", seq.frames, None))
+                if renderer in ("other", "both"):
+                    tag = style(s, n_links)
+                    frames, labels, _ = render(seq, np.random.default_rng(noise_seed + s), STYLES[tag])
+                    runs.append((tag, frames, labels))
+                for tag, frames, labels in runs:
+                    row, _ = run_frames(f"{name}_{n_links}_s{s}_{tag}", seq, frames, root, labels)
+                    rows.append(row)
+                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="experiments/out/motions")
@@ -153,22 +181,9 @@ def main(argv=None) -> int:
     fams = choices(ap, "--families", args.families, FAMILIES)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
-    rows = []
-    for fam in fams:
-        for s in (int(x) for x in args.seeds.split(",")):
-            for n_links in (2, 3):
-                seq = make_sequence(fam, n_links, s)
-                runs = []
-                if args.renderer in ("own", "both"):
-                    runs.append(("own", seq.frames, None))
-                if args.renderer in ("other", "both"):
-                    style = "soft_shadow_jpeg" if s % 2 == 0 else "grazing"
-                    frames, labels, _ = render(seq, np.random.default_rng(500 + s), STYLES[style])
-                    runs.append((style, frames, labels))
-                for tag, frames, labels in runs:
-                    row, _ = run_frames(f"{fam}_{n_links}_s{s}_{tag}", seq, frames, root, labels)
-                    rows.append(row)
-                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    rows = run_chains(fams, [int(x) for x in args.seeds.split(",")], make_sequence,
+                      lambda seed, n_links: "soft_shadow_jpeg" if seed % 2 == 0 else "grazing",
+                      renderer=args.renderer, root=root, noise_seed=500)
     path = Path("experiments/out/motions.csv") if args.out == ap.get_default("out") else root / "motions.csv"
     write_rows(rows, path)
     return 0

@@ -25,8 +25,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decomposition import write_rows  # noqa: E402
-from motions import motion, place_and_render  # noqa: E402
-from other_renderer import STYLES, choices, render, run_frames  # noqa: E402
+from motions import motion, place_and_render, run_chains  # noqa: E402
+from other_renderer import choices  # noqa: E402
 
 
 #: Link sizes per configuration: (length, radius at the link's base, radius at its tip), px.
@@ -69,25 +69,9 @@ def main(argv=None) -> int:
     configs = choices(ap, "--configs", args.configs, CONFIGS)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
-    rows = []
-    for config in configs:
-        for s in (int(x) for x in args.seeds.split(",")):
-            for n_links in (2, 3):
-                seq = make_sequence(config, n_links, s)
-                if seq is None:
-                    print(f"{config}_{n_links}_s{s}: no placement inside the image, skipped", flush=True)
-                    continue
-                runs = []
-                if args.renderer in ("own", "both"):
-                    runs.append(("own", seq.frames, None))
-                if args.renderer in ("other", "both"):
-                    style = OTHER_STYLES[(s + n_links) % len(OTHER_STYLES)]
-                    frames, labels, _ = render(seq, np.random.default_rng(600 + s), STYLES[style])
-                    runs.append((style, frames, labels))
-                for tag, frames, labels in runs:
-                    row, _ = run_frames(f"{config}_{n_links}_s{s}_{tag}", seq, frames, root, labels)
-                    rows.append(row)
-                    print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    rows = run_chains(configs, [int(x) for x in args.seeds.split(",")], make_sequence,
+                      lambda seed, n_links: OTHER_STYLES[(seed + n_links) % len(OTHER_STYLES)],
+                      renderer=args.renderer, root=root, noise_seed=600)
     path = Path("experiments/out/sizes.csv") if args.out == ap.get_default("out") else root / "sizes.csv"
     write_rows(rows, path)
     return 0
