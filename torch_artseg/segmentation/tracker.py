@@ -1084,9 +1084,11 @@ class ArticulatedTracker:
             rms = part.rms_history[-1]
             baseline = part.baseline(o.baseline_frames)
             b1, b2 = float(p.deformation.b1[0]), float(p.deformation.b2[0])
-            if not occluded and is_misfit(rms, baseline, hw, o.thresholds):
+            if not occluded and is_misfit(rms, baseline, hw, o.thresholds) and rms < hw:
                 # a part over bends of opposite signs (a Z) fits them with one that cancels,
-                # its bending zone anywhere: the kink is looked for along the whole part
+                # its bending zone anywhere: the kink is looked for along the whole part.
+                # Not when its data lie beyond its half-width on average: it has lost them
+                # (slid off its link), and a corner of what it now overlaps is not its kink
                 b1, b2 = -hl, hl
             prof = kink_profile(points, my, b1=b1, b2=b2,
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
