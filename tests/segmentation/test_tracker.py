@@ -848,6 +848,37 @@ def test_a_long_z_whose_bending_zone_misses_both_joints_splits_in_time():
     assert lengths[0] == pytest.approx(107.0, abs=15.0) and lengths[1] == pytest.approx(207.0, abs=20.0)
 
 
+def test_the_kink_is_looked_for_along_the_whole_part_only_under_a_misfit_within_its_half_width():
+    """Criterion 3's stretch of the major axis (``_kink_zone``): the part's bending zone,
+    except while its error of fit is far beyond its baseline (``is_misfit``) and under its
+    half-width, not in an occluded frame; then the whole part (a Z's cancelling bend leaves
+    its zone anywhere). A part whose data lie beyond its half-width has slid off its link
+    (a corner of what it overlaps split it into a stub) and keeps its zone."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Part
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+    hw, hl = 8.0, 60.0
+    params = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
+                        Shape(one, hw * one, hl * one, None, 0.5 * one),
+                        GlobalDeformation(0 * one, 1e-3 * one, -14.0 * one, 22.0 * one), None)
+    tr = ArticulatedTracker()
+    th = tr.options.thresholds
+    settled = [0.5] * 12  # a baseline of 0.5 px
+    bound = th.misfit_ratio * 0.5 + th.misfit_error * hw  # the misfit's threshold: 2.2 px
+    assert bound < hw
+    for rms, whole in ((0.6, False), (bound - 0.1, False), (bound + 0.1, True), (hw - 0.1, True),
+                       (hw + 0.1, False), (2.0 * hw, False)):
+        part = Part(1, None, 0, params, rms_history=settled + [rms])
+        zone = tr._kink_zone(part)
+        assert zone == ((-hl, hl) if whole else (-14.0, 22.0)), rms
+        assert tr._kink_zone(part, occluded=True) == (-14.0, 22.0)
+    # no misfit rule: always the zone; a part not yet fitted: its zone
+    off = ArticulatedTracker(options=TrackerOptions(thresholds=SplitThresholds(misfit_error=None)))
+    assert off._kink_zone(Part(1, None, 0, params, rms_history=settled + [hw - 0.1])) == (-14.0, 22.0)
+    assert tr._kink_zone(Part(1, None, 0, params)) == (-14.0, 22.0)
+
+
 def test_fit_rtol_is_the_fits_tolerance(monkeypatch):
     """The tracker's fits use ``fit_rtol`` as their convergence tolerance: a looser one
     stops them in fewer steps (the first frames of an arm)."""

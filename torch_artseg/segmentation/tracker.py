@@ -1083,13 +1083,7 @@ class ArticulatedTracker:
             wi = wi.masked_fill(self._joint_corners(part, points), 0.0)
             rms = part.rms_history[-1]
             baseline = part.baseline(o.baseline_frames)
-            b1, b2 = float(p.deformation.b1[0]), float(p.deformation.b2[0])
-            if not occluded and is_misfit(rms, baseline, hw, o.thresholds) and rms < hw:
-                # a part over bends of opposite signs (a Z) fits them with one that cancels,
-                # its bending zone anywhere: the kink is looked for along the whole part.
-                # Not when its data lie beyond its half-width on average: it has lost them
-                # (slid off its link), and a corner of what it now overlaps is not its kink
-                b1, b2 = -hl, hl
+            b1, b2 = self._kink_zone(part, occluded=occluded)
             prof = kink_profile(points, my, b1=b1, b2=b2,
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
             turning, ky = strongest_kink(prof, my)
@@ -1115,6 +1109,26 @@ class ArticulatedTracker:
         if best is None:
             return None
         return self._split(best[0], best[1].kink_y, t, points)
+
+    def _kink_zone(self, part: Part, *, occluded: bool = False) -> tuple[float, float]:
+        """The stretch ``(b1, b2)`` of part ``part``'s major axis where criterion 3 looks for
+        a kink: its bending zone, or the whole part (``-hl, hl``) while its latest error of
+        fit is a misfit (:func:`~torch_artseg.segmentation.criteria.is_misfit` against its
+        baseline) yet under its half-width, in a frame not known to be occluded.
+
+        A part over bends of opposite signs (a Z) fits them with one that cancels, its
+        bending zone anywhere. A part whose data lie beyond its half-width on average has
+        lost them (slid off its link): a corner of what it now overlaps is not its kink."""
+        o = self.options
+        p = part.params
+        b1, b2 = float(p.deformation.b1[0]), float(p.deformation.b2[0])
+        if occluded or not part.rms_history:
+            return b1, b2
+        hw, hl = float(p.half_width()[0]), float(p.half_length()[0])
+        rms = part.rms_history[-1]
+        if is_misfit(rms, part.baseline(o.baseline_frames), hw, o.thresholds) and rms < hw:
+            return -hl, hl
+        return b1, b2
 
     def _bending_explains(self, part: Part, points: Tensor, weights: Tensor, report: CriteriaReport,
                           half_width: float, near: Tensor | None) -> bool:
