@@ -170,23 +170,34 @@ def run_chains(names, seeds, make, style, *, renderer: str, root: Path, noise_se
     return rows
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="experiments/out/motions")
-    ap.add_argument("--families", default=",".join(FAMILIES))
-    ap.add_argument("--seeds", default="0,1")
+def chains_main(argv, *, description: str, stem: str, flag: str, names, seeds: str, make, style,
+                noise_seed: int) -> int:
+    """The command line of a script that runs chains through :func:`run_chains`: ``--out``
+    (default ``experiments/out/<stem>``), ``flag`` (which of ``names``, comma-separated,
+    default all), ``--seeds`` (default ``seeds``), ``--renderer``, ``--threads``; writes the
+    rows to ``experiments/out/<stem>.csv`` (``<out>/<stem>.csv`` for another ``--out``)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--out", default=f"experiments/out/{stem}")
+    ap.add_argument(flag, default=",".join(names))
+    ap.add_argument("--seeds", default=seeds)
     ap.add_argument("--renderer", choices=("own", "other", "both"), default="both")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
-    fams = choices(ap, "--families", args.families, FAMILIES)
+    picked = choices(ap, flag, getattr(args, flag.lstrip("-")), names)
     torch.set_num_threads(args.threads)
     root = Path(args.out)
-    rows = run_chains(fams, [int(x) for x in args.seeds.split(",")], make_sequence,
-                      lambda seed, n_links: "soft_shadow_jpeg" if seed % 2 == 0 else "grazing",
-                      renderer=args.renderer, root=root, noise_seed=500)
-    path = Path("experiments/out/motions.csv") if args.out == ap.get_default("out") else root / "motions.csv"
+    rows = run_chains(picked, [int(x) for x in args.seeds.split(",")], make, style,
+                      renderer=args.renderer, root=root, noise_seed=noise_seed)
+    path = Path(f"experiments/out/{stem}.csv") if args.out == ap.get_default("out") else root / f"{stem}.csv"
     write_rows(rows, path)
     return 0
+
+
+def main(argv=None) -> int:
+    return chains_main(argv, description=__doc__.splitlines()[0], stem="motions", flag="--families",
+                       names=FAMILIES, seeds="0,1", make=make_sequence,
+                       style=lambda seed, n_links: "soft_shadow_jpeg" if seed % 2 == 0 else "grazing",
+                       noise_seed=500)
 
 
 if __name__ == "__main__":

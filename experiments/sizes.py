@@ -16,17 +16,13 @@ Writes ``experiments/out/sizes.csv``; ``--configs`` and ``--seeds`` choose the r
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from decomposition import write_rows  # noqa: E402
-from motions import motion, place_and_render, run_chains  # noqa: E402
-from other_renderer import choices  # noqa: E402
+from motions import chains_main, motion, place_and_render  # noqa: E402
 
 
 #: Link sizes per configuration: (length, radius at the link's base, radius at its tip), px.
@@ -59,22 +55,10 @@ def make_sequence(config: str, n_links: int, seed: int):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="experiments/out/sizes")
-    ap.add_argument("--configs", default=",".join(CONFIGS))
-    ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--renderer", choices=("own", "other", "both"), default="both")
-    ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args(argv)
-    configs = choices(ap, "--configs", args.configs, CONFIGS)
-    torch.set_num_threads(args.threads)
-    root = Path(args.out)
-    rows = run_chains(configs, [int(x) for x in args.seeds.split(",")], make_sequence,
-                      lambda seed, n_links: OTHER_STYLES[(seed + n_links) % len(OTHER_STYLES)],
-                      renderer=args.renderer, root=root, noise_seed=600)
-    path = Path("experiments/out/sizes.csv") if args.out == ap.get_default("out") else root / "sizes.csv"
-    write_rows(rows, path)
-    return 0
+    return chains_main(argv, description=__doc__.splitlines()[0], stem="sizes", flag="--configs",
+                       names=CONFIGS, seeds="0,1,2", make=make_sequence,
+                       style=lambda seed, n_links: OTHER_STYLES[(seed + n_links) % len(OTHER_STYLES)],
+                       noise_seed=600)
 
 
 if __name__ == "__main__":
