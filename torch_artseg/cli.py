@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the camera moves: do not remember the background seen behind the object "
                           "in earlier frames (by default a fixed camera is assumed, and a background "
                           "blotch the object moves onto is known from before)")
+    fit.add_argument("--dark-rim", action="store_true",
+                     help="take back a shaded rim that sinks into a dark or grey background by its "
+                          "profile (Segmenter(dark_rim=0.6); off by default: it recovers such rims, "
+                          "but moved the joints of other sequences both ways)")
     fit.add_argument("--nearest-labels", action="store_true",
                      help="label the pixels where two joined parts overlap by the nearest part's "
                           "surface always (by default the shading shows, per joint, whether one part "
@@ -177,12 +181,18 @@ def _options(args, *, three_d: bool = False):
 
 
 def _segmenter(args):
-    """The frames' segmenter: the default one, or one without background memory."""
-    if not getattr(args, "moving_camera", False):
+    """The frames' segmenter: the default one (None), or one without background memory
+    (``--moving-camera``) or with the dark rim's profile test (``--dark-rim``)."""
+    options = {}
+    if getattr(args, "moving_camera", False):
+        options["background_memory"] = 0
+    if getattr(args, "dark_rim", False):
+        options["dark_rim"] = 0.6
+    if not options:
         return None
     from .io import Segmenter
 
-    return Segmenter(background_memory=0)
+    return Segmenter(**options)
 
 
 def _run(frames, out: Path, args, masks=None):

@@ -427,3 +427,35 @@ def test_max_iter_zero_evaluates_the_start_only():
     torch.testing.assert_close(res.energy, data_energy(data, samples, index=corr.index), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="max_iter"):
         fit_part(data, max_iter=-1)
+
+
+def test_the_robust_scale_follows_the_half_width_down_to_half_the_start():
+    """The robust scale is ``robust_scale`` times the part's half-width, but never below half
+    the half-width the fit started from: a step that shrinks the part lowers its data
+    energy by shrinking the scale too, and without the floor a part born of a split
+    collapsed to no width in one accepted step (its energy with it) and left its data. The
+    returned energy is that of the returned parameters under that scale."""
+    from torch_artseg.fitting.forces import data_energy
+    from torch_artseg.models.part import contour_u_even
+
+    p = _true_params(2, seed=33)
+    data = _contours(p, 150, sigma_rel=0.01, seed=34)
+    for wide in (1.6, 3.0):  # the fit narrows the part to 1 / wide of its start
+        p0 = p._replace(shape=p.shape._replace(a1=wide * p.shape.a1))
+        res = fit_part(data, init=p0, robust="cauchy", max_iter=40)
+        assert torch.all(res.params.shape.a1 < 0.8 * p0.shape.a1)
+        u = contour_u_even(p0.shape, 192)
+        with torch.no_grad():
+            samples = PartModel.from_params(res.params)(u)
+        corr = closest_points(data, samples, search="vertex")
+
+        def energy(a1):
+            return data_energy(data, samples, robust="cauchy", robust_scale=0.5 * res.params.shape.a0 * a1,
+                               index=corr.index)
+
+        floor = 0.5 * p0.shape.a1
+        torch.testing.assert_close(res.energy, energy(torch.maximum(res.params.shape.a1, floor)),
+                                   rtol=1e-9, atol=1e-12)
+        if wide == 3.0:
+            assert torch.all(res.params.shape.a1 < floor)  # the floor holds the scale
+            assert not torch.allclose(res.energy, energy(res.params.shape.a1), rtol=1e-3)

@@ -202,11 +202,39 @@ def test_shaded_rim_recovers_the_dark_side(seed):
 
 def test_shaded_rim_off_when_the_object_has_the_background_hue():
     """A grey cylinder on a grey background: the shading line passes through the background
-    colour, shade cannot be told from background there, and nothing is added."""
+    colour, shade cannot be told from background by colour, and the colour test adds
+    nothing; the profile test (``dark_rim``) takes part of the dark rim back, and nothing
+    beyond the cylinder."""
     frame, inside = _shaded_cylinder((0.3, 0.3, 0.3), (0.9, 0.9, 0.9), seed=4)
-    on = Segmenter().segment(frame).mask
+    colour_only = Segmenter().segment(frame).mask  # dark_rim is off by default
     off = Segmenter(shaded_rim=False).segment(frame).mask
-    assert (on ^ off).sum() <= 0.005 * inside.sum()
+    assert (colour_only ^ off).sum() <= 0.005 * inside.sum()
+    on = Segmenter(dark_rim=0.6).segment(frame).mask
+    assert (on & inside).sum() >= (off & inside).sum() + 0.04 * inside.sum()
+    assert (on & ~inside).sum() <= 0.005 * inside.sum()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dark_rim_recovers_the_shaded_side_on_a_dark_background(seed):
+    """A magenta cylinder on a near-black background, lit from above: its lower rim falls to
+    the ambient light, and mixing with the background and shading give the same colours.
+    Its profile does tell them apart (a rim pixel is nearly as bright as the pixel inside
+    it, a blurred edge pixel much less): with ``dark_rim`` the rim is recovered, nothing
+    spills, and the lit side's edge does not move."""
+    frame, inside = _shaded_cylinder((0.055, 0.055, 0.055), (0.95, 0.55, 0.95), ambient=0.12,
+                                     light=(0.0, -0.8), seed=seed)
+    on = Segmenter(dark_rim=0.6).segment(frame).mask
+    off = Segmenter().segment(frame).mask  # dark_rim is off by default
+    rec = lambda m: (m & inside).sum() / inside.sum()  # noqa: E731
+    spill = lambda m: (m & ~inside).sum() / inside.sum()  # noqa: E731
+    assert rec(off) < 0.92
+    assert rec(on) > rec(off) + 0.04
+    assert spill(on) <= spill(off) + 0.01
+    upper = np.zeros_like(inside)
+    upper[:50] = True  # the lit side: same edge
+    assert ((on ^ off) & upper).sum() <= 0.01 * inside.sum()
+    with pytest.raises(ValueError, match="dark_rim"):
+        Segmenter(dark_rim=1.0)
 
 
 def test_shaded_rim_leaves_a_flat_blurred_edge():

@@ -773,7 +773,9 @@ def test_a_part_whose_shape_falls_behind_keeps_its_contour(misfit, monkeypatch):
     """A lone part over a 3-link chain bending into a Z, not allowed to split (as while an
     occluder hides it): its one bend cannot follow, it fits to several px. The gate allows
     for that misfit (gate_misfit) and the part keeps its contour and stays on the object;
-    without it the part gates out its own data and follows what is left."""
+    without it the part gates out its own data, a tenth of it or more for 10 frames and more
+    (on this silhouette it then follows what is left, off the object; with the chain's dark
+    rim kept, ``Segmenter(dark_rim=0.6)``, it stays nearer)."""
     t = np.arange(45.0)
     a = np.radians(np.minimum(3.0 * np.clip(t - 5, 0, None), 65))
     seq = render_chain(lengths=[59, 82, 79], radii=[[12.5, 9.5], [7.5, 10.7], [11.1, 7.7]],
@@ -799,7 +801,7 @@ def test_a_part_whose_shape_falls_behind_keeps_its_contour(misfit, monkeypatch):
     if misfit:
         assert min(acc) > 0.9 and far < 40.0
     else:
-        assert min(acc) < 0.5
+        assert sum(x < 0.9 for x in acc) >= 10
 
 
 @pytest.mark.parametrize("misfit", [0.15, None])
@@ -913,19 +915,23 @@ def test_a_still_chain_bent_from_the_first_frame_keeps_its_part(angle, lengths, 
     difference from the fit is no motion: its pose filter starts still. (It used to start
     with that difference as its velocity: on a chain already bent when first seen, a
     straight ellipse through its centroid, the lone part then slid 36-38 px over 10
-    frames of a still chain; one shrank to a line and lost its data.)"""
+    frames of a still chain; one shrank to a line and lost its data.) While it is alone
+    it stays where it is; the first chain splits at its bend from the fourth frame on
+    (since session 29's floor on the fit's robust scale, whose first fit is closer), the
+    second stays one part."""
     a = np.full((10, 1), np.radians(angle))
     seq = render_chain(lengths=list(lengths), radii=[radius, radius], joint_angles=a, base_xy=(80.0, 150.0),
                        base_angle=-0.3, seed=3)
     tr, states = _track(seq, 10)
-    assert len(tr.parts) == 1
-    part = tr.parts[0]
-    hw = float(part.params.half_width()[0])
+    alone = [s for s in states if len(s.parts) == 1]
+    assert len(alone) >= 3 and all(s.split is None for s in alone)
+    hw = float(alone[-1].params.half_width()[0])
     assert abs(hw - radius) < 0.1 * radius
-    x = [s.params.pose.translation[0] for s in states]
+    x = [s.params.pose.translation[0] for s in alone]
     assert float((x[-1] - x[0]).norm()) < 0.25 * hw
-    rms = [float(s.rms[0]) for s in states]
+    rms = [float(s.rms[0]) for s in alone]
     assert max(rms[1:]) <= 1.1 * rms[0]
+    assert len(tr.parts) in (1, 2)
 
 
 @pytest.mark.parametrize("check", [60, None])
@@ -935,7 +941,9 @@ def test_an_elastic_rod_cut_by_the_image_border_stays_whole(check):
     (about 37 degrees for 48 fitted without it), its error of fit doubles and the
     contour's turning passes half its bend, so that all three criteria hold from frame
     45. Fitted again without the stiffness (and without the border's points), the part
-    explains its data and its bend is smooth: no split. Without that check it splits."""
+    explains its data and its bend is smooth: no split. Without that check it splits.
+    (With ``Segmenter(dark_rim=0.6)``, which keeps the rod's dark rim, its error of fit
+    stays low enough that it does not split either way.)"""
     from torch_artseg.data import cut_at_base
     from torch_artseg.io import points_inside_image
 

@@ -83,7 +83,11 @@ class FitOptions:
     n_samples: model samples for correspondences (2D: contour points, an int; 3D: the
     ``(nu, nv)`` latitude x longitude grid, or an int ``nu`` for ``(nu, 2 nu)``); max_iter: Euler steps per stage (0: the start is only evaluated); rtol: convergence tolerance on
     the relative energy decrease; robust / robust_scale: robust penalty, the
-    scale relative to the part's half-width (``robust_scale * a0 a1``);
+    scale relative to the part's half-width (``robust_scale * a0 a1``), but never below
+    half of the half-width the fit started from: a step is accepted where it lowers the
+    energy, and a step that shrinks the part lowers its data energy by shrinking the scale
+    too (a part born of a split whose width went to nothing in one step, its energy with
+    it, left its data for its joint's pull, 160 px away);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
     (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
     fit_bending / fit_taper / fit_shape: which global groups move; search:
@@ -444,10 +448,12 @@ def fit_model(model: PartModel, points: Tensor, *, mask: Tensor | None = None, w
         stages.append(("local", names + ["local"]))
 
     cache = _IndexCache(points, closed, o.search)
+    # the robust scale's floor: half the starting half-width (see FitOptions.robust_scale)
+    a1_floor = (0.5 * model.a1).detach().clone()
 
     def energies(include_local: bool, index: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         samples = model(u_s)
-        scale = o.robust_scale * (model.a0 * model.a1).detach()
+        scale = o.robust_scale * (model.a0 * torch.maximum(model.a1, a1_floor)).detach()
         if index is None:
             index = cache.search(samples.detach(), None if opt.converged is None else ~opt.converged)
         de = weighted_data_energy(points, samples, w, robust=o.robust, robust_scale=scale, closed=closed,

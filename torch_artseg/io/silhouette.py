@@ -261,7 +261,33 @@ class Segmenter:
             the shading line than the mixing line, differs from the background by more than
             ``weak_threshold`` (default 4) noise units of that average, and is not shadow;
             at most 3 rings are added. Off where the object's colour and the background's
-            have the same chromaticity (a shading line through the background).
+            have the same chromaticity (a shading line through the background): there
+            ``dark_rim``, if set, applies.
+        dark_rim: with ``shaded_rim``, where the shading line of the object's colour passes
+            through the background (a dark background, or a grey one under a grey object:
+            mixing and shading cannot be told apart by colour), the rim is taken back by its
+            profile instead (None, the default: off; 0.6 is the value measured, see below).
+            A pixel next to the object, 4-adjacent
+            to it, joins it when its difference to the background along the colour of its
+            inner neighbours (the object pixels 4-adjacent to it) is more than ``dark_rim``
+            of theirs (both averaged along the ring, 1 px, against the noise): a lower bound
+            of its coverage where the shade only falls towards the rim, the object's colour
+            at a dark rim not being known. It must also differ from the background by more
+            than ``weak_threshold`` (default 4) noise units of that average, lie
+            nearer the mixing of the background and those neighbours than the background
+            darkened down to ``deep_shadow_ratio`` (a cast shadow), and not be shadow; at
+            most 3 rings are added. Half of the neighbours' difference would be the
+            coverage test of an edge that is not blurred; next to a blurred edge the inner
+            neighbour is itself partly background, and 0.5 moved such edges outwards (on
+            the project's chains, before the average along the ring, 0.6 kept 67-90 % of the
+            rim that 0.5 recovered and 30-80 % of the pixels beyond the edge it added). A
+            magenta chain on near-black, lit from one side, lost its dark side's 2-3 px rim:
+            15 % of a thin chain's pixels, 3.4 % with it (labels of that scene's 3-link
+            chains 0.84-0.91, 0.93-0.96 with it). Off by default: the silhouette's pixels
+            it moves, one or two a frame on most sequences, moved the tracker's joints both
+            ways (the second renderer's 48 chains: 2 more of 72 joints beyond 2.5 px; a
+            cropped finger whose tip link leaves the picture: its tip joint 1.9 -> 5.8 px
+            mean), session 29.
         deep_shadow_ratio: a darker cast shadow, down to this brightness ratio (default 0.4,
             i.e. up to 60 % darkening; None: off), is taken out of the object where it keeps
             the background's chromaticity and is nearer the background's darkening than the
@@ -338,6 +364,7 @@ class Segmenter:
         weak_threshold: float | None = 4.0,
         edge_contrast: str = "interior",
         shaded_rim: bool = True,
+        dark_rim: float | None = None,
         local_background: bool = True,
         deep_shadow_ratio: float | None = 0.4,
         max_shadow_fraction: float = 1.0 / 3.0,
@@ -350,6 +377,9 @@ class Segmenter:
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
         self.edge_contrast = edge_contrast
         self.shaded_rim = bool(shaded_rim)
+        if dark_rim is not None and not 0.0 < dark_rim < 1.0:
+            raise ValueError(f"dark_rim: expected None or a fraction in (0, 1), got {dark_rim!r}")
+        self.dark_rim = None if dark_rim is None else float(dark_rim)
         self.local_background = bool(local_background)
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
@@ -945,13 +975,18 @@ class Segmenter:
 
     def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray,
                      noise: np.ndarray) -> np.ndarray:
-        """Add the object's shaded rim (see ``shaded_rim``), in the object's bounding box."""
+        """Add the object's shaded rim (see ``shaded_rim`` and ``dark_rim``), in the object's
+        bounding box."""
         x0, y0, x1, y1 = _box_around(mask, 8)
         box = (slice(y0, y1), slice(x0, x1))
-        grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), np.ascontiguousarray(img[box]),
-                                 np.ascontiguousarray(bg[box]), noise,
-                                 min_distance=4.0 if self.weak_threshold is None else float(self.weak_threshold),
-                                 shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
+        min_distance = 4.0 if self.weak_threshold is None else float(self.weak_threshold)
+        img_b, bg_b = np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box])
+        grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), img_b, bg_b, noise,
+                                 min_distance=min_distance, shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
+        if self.dark_rim is not None:
+            grown = _grow_dark_rim_box(grown, img_b, bg_b, noise, coverage=self.dark_rim,
+                                       min_distance=min_distance, shadow_ratio=self.shadow_ratio,
+                                       deep_ratio=self.deep_shadow_ratio or self.shadow_ratio)
         out = mask.copy()
         out[box] = grown
         added = (out > 0) & (mask == 0)
@@ -985,6 +1020,62 @@ def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float)
     wts = _inverse_variance(sigma)
     return _shadow_test((f * b * wts).sum(-1), (b * b * wts).sum(-1) + np.float32(1e-12),
                         (f * f * wts).sum(-1), ratio)
+
+
+_CROSS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
+
+
+def _grow_dark_rim_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
+                       coverage: float, min_distance: float, shadow_ratio: float | None,
+                       deep_ratio: float | None, rings: int = 3, sigma: float = 1.0) -> np.ndarray:
+    """Grow ``mask (h, w) uint8`` by the pixels of a rim whose shading line passes through
+    the background (see ``Segmenter(dark_rim=...)``), one ring at a time.
+
+    Colours in noise units (``noise (3,)``). For a ring pixel 4-adjacent to the mask: ``n``
+    the mean colour of its 4-adjacent mask pixels; ``f`` its colour and ``n`` averaged along
+    the ring (Gaussian weights, ``sigma`` px, over the ring's pixels only, so that the
+    decision follows the edge rather than each pixel's noise), ``b`` its background. It
+    joins when the background lies within ``min_distance`` of the shading line ``{s n}``,
+    ``(f - b).(n - b) > coverage |n - b|^2``, ``|f - b|`` exceeds ``min_distance`` times the
+    noise of the average, ``f`` is nearer the line from ``b`` to ``n`` than the background
+    darkened down to ``deep_ratio``, and ``f`` is not the background darkened down to
+    ``shadow_ratio`` with its chromaticity kept.
+    """
+    wts = (1.0 / noise.astype(np.float32)).reshape(1, 1, 3)
+    imgw, bgw = img * wts, bg * wts
+    g = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma)) + 1, sigma).astype(np.float32)
+    g2 = (g * g).astype(np.float32)
+    grown = mask.copy()
+    for _ in range(rings):
+        gf = grown.astype(np.float32)
+        cnt = cv2.filter2D(gf, -1, _CROSS, borderType=cv2.BORDER_CONSTANT)
+        ring = ((cnt > 0) & (grown == 0)).astype(np.float32)
+        ys, xs = np.nonzero(ring)
+        if len(ys) == 0:
+            break
+        inner = cv2.filter2D(imgw * gf[..., None], -1, _CROSS, borderType=cv2.BORDER_CONSTANT)
+        inner /= np.maximum(cnt, np.float32(1.0))[..., None]
+        den = np.maximum(cv2.sepFilter2D(ring, -1, g, g)[ys, xs], 1e-6)
+        scale = np.sqrt(np.maximum(cv2.sepFilter2D(ring, -1, g2, g2)[ys, xs], 1e-12)) / den
+        f = cv2.sepFilter2D(imgw * ring[..., None], -1, g, g)[ys, xs] / den[:, None]
+        n = cv2.sepFilter2D(inner * ring[..., None], -1, g, g)[ys, xs] / den[:, None]
+        b = bgw[ys, xs]
+        d, e = f - b, n - b
+        a = (d * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-12)
+        bb, bn, nn = (b * b).sum(-1), (b * n).sum(-1), (n * n).sum(-1)
+        d_bg_line = np.sqrt(np.maximum(bb - bn * bn / np.maximum(nn, 1e-12), 0.0))
+        ok = (a > coverage) & (d_bg_line <= min_distance) & (np.linalg.norm(d, axis=-1) > min_distance * scale)
+        if deep_ratio is not None:
+            nb = np.sqrt(bb)
+            t = np.clip((f * b).sum(-1) / np.maximum(nb, 1e-6), deep_ratio * nb, nb)
+            d_shadow = np.linalg.norm(f - (t / np.maximum(nb, 1e-6))[:, None] * b, axis=-1)
+            ok &= np.linalg.norm(d - a[:, None] * e, axis=-1) < d_shadow
+        if shadow_ratio is not None:
+            ok &= ~_shadow_test((f * b).sum(-1), bb + np.float32(1e-12), (f * f).sum(-1), shadow_ratio)
+        if not ok.any():
+            break
+        grown[ys[ok], xs[ok]] = 1
+    return grown
 
 
 def _box_around(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
