@@ -87,7 +87,7 @@ class FitOptions:
     half of the half-width the fit started from: a step is accepted where it lowers the
     energy, and a step that shrinks the part lowers its data energy by shrinking the scale
     too (a part born of a split whose width went to nothing in one step, its energy with
-    it, left its data for its joint's pull, 160 px away);
+    it, was moved 160 px off its data by that step);
     stiffness: ``(w0, w1)`` of the thin-plate energy, per unit of data density
     (multiplied by ``N / 2 pi``); refresh: damping refresh period in steps;
     fit_bending / fit_taper / fit_shape: which global groups move; search:
