@@ -1022,6 +1022,14 @@ def _shadow_flags(f: np.ndarray, b: np.ndarray, sigma: np.ndarray, ratio: float)
                         (f * f * wts).sum(-1), ratio)
 
 
+def _shadow_line_distance(f: np.ndarray, b: np.ndarray, bb: np.ndarray, ratio: float) -> np.ndarray:
+    """``(N,)`` distance of colours ``f (N, 3)`` to the background ``b (N, 3)`` darkened by
+    a factor in ``[ratio, 1]`` (its shadow line), ``bb`` the squared norms of ``b``."""
+    nb = np.sqrt(bb)
+    t = np.clip((f * b).sum(-1) / np.maximum(nb, 1e-6), ratio * nb, nb)
+    return np.linalg.norm(f - (t / np.maximum(nb, 1e-6))[:, None] * b, axis=-1)
+
+
 _CROSS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
 
 
@@ -1066,10 +1074,7 @@ def _grow_dark_rim_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise:
         d_bg_line = np.sqrt(np.maximum(bb - bn * bn / np.maximum(nn, 1e-12), 0.0))
         ok = (a > coverage) & (d_bg_line <= min_distance) & (np.linalg.norm(d, axis=-1) > min_distance * scale)
         if deep_ratio is not None:
-            nb = np.sqrt(bb)
-            t = np.clip((f * b).sum(-1) / np.maximum(nb, 1e-6), deep_ratio * nb, nb)
-            d_shadow = np.linalg.norm(f - (t / np.maximum(nb, 1e-6))[:, None] * b, axis=-1)
-            ok &= np.linalg.norm(d - a[:, None] * e, axis=-1) < d_shadow
+            ok &= np.linalg.norm(d - a[:, None] * e, axis=-1) < _shadow_line_distance(f, b, bb, deep_ratio)
         if shadow_ratio is not None:
             ok &= ~_shadow_test((f * b).sum(-1), bb + np.float32(1e-12), (f * f).sum(-1), shadow_ratio)
         if not ok.any():
@@ -1140,9 +1145,7 @@ def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: n
               & (beta >= 0.0) & (beta <= 1.5 * a) & (d_bg_line > min_distance * scale))
         if shadow_ratio is not None:
             # a darkening of the background that keeps its chromaticity is a shadow
-            nb = np.sqrt(bb)
-            t = np.clip((f * b).sum(-1) / np.maximum(nb, 1e-6), shadow_ratio * nb, nb)
-            d_shadow = np.linalg.norm(f - (t / np.maximum(nb, 1e-6))[:, None] * b, axis=-1)
+            d_shadow = _shadow_line_distance(f, b, bb, shadow_ratio)
             fit = np.linalg.norm(d + a[:, None] * b - beta[:, None] * c, axis=-1)
             ok &= fit < d_shadow
         if not ok.any():
