@@ -910,15 +910,16 @@ def test_fit_rtol_is_the_fits_tolerance(monkeypatch):
 
 
 @pytest.mark.parametrize("angle,lengths,radius", [(40.0, (90.0, 80.0), 9.0), (45.0, (80.0, 80.0), 11.0)])
-def test_a_still_chain_bent_from_the_first_frame_keeps_its_part(angle, lengths, radius):
+def test_a_still_chain_bent_from_the_first_frame_does_not_slide_while_alone(angle, lengths, radius):
     """The first part's first fit starts from the contour's moments, a guess whose
     difference from the fit is no motion: its pose filter starts still. (It used to start
     with that difference as its velocity: on a chain already bent when first seen, a
     straight ellipse through its centroid, the lone part then slid 36-38 px over 10
     frames of a still chain; one shrank to a line and lost its data.) While it is alone
-    it stays where it is; the first chain splits at its bend from the fourth frame on
-    (since session 29's floor on the fit's robust scale, whose first fit is closer), the
-    second stays one part."""
+    (at least its first 3 frames) it stays where it is, with the link's half-width and an
+    error of fit that does not grow. It may then split at its bend, into the chain's two
+    links (the first of these does from its fourth frame since session 29's floor on the
+    fit's robust scale, which brings its first fit closer), and into nothing more."""
     a = np.full((10, 1), np.radians(angle))
     seq = render_chain(lengths=list(lengths), radii=[radius, radius], joint_angles=a, base_xy=(80.0, 150.0),
                        base_angle=-0.3, seed=3)

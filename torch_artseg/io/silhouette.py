@@ -267,10 +267,9 @@ class Segmenter:
             through the background (a dark background, or a grey one under a grey object:
             mixing and shading cannot be told apart by colour), the rim is taken back by its
             profile instead (None, the default: off; 0.6 is the value measured, see below).
-            A pixel next to the object, 4-adjacent
-            to it, joins it when its difference to the background along the colour of its
-            inner neighbours (the object pixels 4-adjacent to it) is more than ``dark_rim``
-            of theirs (both averaged along the ring, 1 px, against the noise): a lower bound
+            A pixel next to the object, 4-adjacent to it, joins it when its difference to
+            the background along the colour of its inner neighbours (the object pixels
+            4-adjacent to it) is more than ``dark_rim`` of theirs (both averaged along the ring, 1 px, against the noise): a lower bound
             of its coverage where the shade only falls towards the rim, the object's colour
             at a dark rim not being known. It must also differ from the background by more
             than ``weak_threshold`` (default 4) noise units of that average, lie
