@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_artseg.segmentation.joints import JointSolution, joint_residuals, solve_joint
+from torch_artseg.segmentation.joints import JointSolution, axes_crossing, joint_residuals, solve_joint
 
 
 def rot2(theta):
@@ -400,3 +400,101 @@ def test_robust_batched_equals_loop():
     assert float(b.weights[0, 3]) < 0.05 and float(b.weights[1, 7]) < 0.05 and float(b.weights[1, 0]) == 0.0
     with pytest.raises(TypeError, match="bool"):
         solve_joint_robust(R0, c0, R1, c1, noise=eye, mask=mask.double())
+
+
+# ----------------------------------------------------------------------------- axes_crossing
+
+
+def _axes_through(J, R0, R1, y0, y1):
+    """Frames whose axes pass through ``J``: origins ``J - y R[:, 1]``."""
+    return J - y0[..., None] * R0[..., :, 1], J - y1[..., None] * R1[..., :, 1]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_axes_crossing_finds_the_common_point(d):
+    gen = torch.Generator().manual_seed(20)
+    R0, _, R1, _, _, _ = chain(d, 6, gen=gen)
+    J = torch.randn(6, d, generator=gen, dtype=torch.float64)
+    y0 = torch.randn(6, generator=gen, dtype=torch.float64) * 3
+    y1 = torch.randn(6, generator=gen, dtype=torch.float64) * 3
+    c0, c1 = _axes_through(J, R0, R1, y0, y1)
+    cr = axes_crossing(R0, c0, R1, c1, lateral=0.1)
+    torch.testing.assert_close(cr.y0, y0)
+    torch.testing.assert_close(cr.y1, y1)
+    torch.testing.assert_close(cr.point, J)
+    cosang = (R0[..., :, 1] * R1[..., :, 1]).sum(-1)
+    torch.testing.assert_close(cr.sin_angle, (1 - cosang ** 2).sqrt())
+
+
+def test_axes_crossing_ignores_a_slide_along_an_axis():
+    # a part's frame that slides along its own axis moves its coordinate of the crossing
+    # by exactly the slide, and the crossing not at all
+    gen = torch.Generator().manual_seed(21)
+    R0, _, R1, _, _, _ = chain(2, 5, gen=gen)
+    J = torch.randn(5, 2, generator=gen, dtype=torch.float64)
+    c0, c1 = _axes_through(J, R0, R1, torch.full((5,), 4.0, dtype=torch.float64),
+                           torch.full((5,), -3.0, dtype=torch.float64))
+    slide = torch.linspace(-2.0, 2.0, 5, dtype=torch.float64)
+    cr = axes_crossing(R0, c0 + slide[:, None] * R0[:, :, 1], R1, c1, lateral=0.1)
+    torch.testing.assert_close(cr.y0, 4.0 - slide)
+    torch.testing.assert_close(cr.point, J)
+
+
+def test_axes_crossing_3d_skew_lines_closest_approach():
+    R0 = torch.eye(3, dtype=torch.float64)
+    R1 = rot3(torch.tensor([0.0, 0.0, math.pi / 2], dtype=torch.float64))  # its y axis along -x
+    c0 = torch.zeros(3, dtype=torch.float64)
+    c1 = torch.tensor([0.0, 2.0, 1.0], dtype=torch.float64)  # 1 above the first axis
+    cr = axes_crossing(R0, c0, R1, c1, lateral=0.1)
+    assert float(cr.y0) == pytest.approx(2.0)
+    assert float(cr.y1) == pytest.approx(0.0, abs=1e-12)
+    torch.testing.assert_close(cr.point, torch.tensor([0.0, 2.0, 0.5], dtype=torch.float64))
+    assert float(cr.sin_angle) == pytest.approx(1.0)
+
+
+def test_axes_crossing_covariance_matches_monte_carlo():
+    gen = torch.Generator().manual_seed(22)
+    R0 = rot2(torch.tensor(0.3, dtype=torch.float64))
+    R1 = rot2(torch.tensor(1.4, dtype=torch.float64))
+    J = torch.tensor([3.0, -2.0], dtype=torch.float64)
+    c0, c1 = _axes_through(J, R0, R1, torch.tensor(5.0, dtype=torch.float64), torch.tensor(-4.0, dtype=torch.float64))
+    lat = 0.1
+    n = 20000
+    n0 = torch.randn(n, 1, generator=gen, dtype=torch.float64) * lat
+    n1 = torch.randn(n, 1, generator=gen, dtype=torch.float64) * lat
+    cr = axes_crossing(R0.expand(n, 2, 2), c0 + n0 * R0[:, 0], R1.expand(n, 2, 2), c1 + n1 * R1[:, 0], lateral=lat)
+    emp = torch.cov(torch.stack([cr.y0, cr.y1]))
+    ref = axes_crossing(R0, c0, R1, c1, lateral=lat).covariance
+    torch.testing.assert_close(emp, ref, rtol=0.05, atol=1e-4)
+    # perpendicular axes: each coordinate is fixed by the other axis alone, lat^2 I
+    perp = axes_crossing(R0, c0, rot2(torch.tensor(0.3 + math.pi / 2, dtype=torch.float64)), c1, lateral=lat)
+    torch.testing.assert_close(perp.covariance, lat ** 2 * torch.eye(2, dtype=torch.float64))
+    # nearly parallel axes: the coordinates are barely determined
+    par = axes_crossing(R0, c0, rot2(torch.tensor(0.31, dtype=torch.float64)), c1, lateral=lat)
+    assert float(par.covariance[0, 0]) > 100 * lat ** 2
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_axes_crossing_batched_equals_loop_and_gradcheck(d):
+    gen = torch.Generator().manual_seed(23)
+    R0, c0, R1, c1, _, _ = chain(d, 4, gen=gen)
+    cr = axes_crossing(R0, c0, R1, c1, lateral=0.2)
+    for t in range(4):
+        one = axes_crossing(R0[t], c0[t], R1[t], c1[t], lateral=0.2)
+        for a, b in zip(one, cr):
+            torch.testing.assert_close(a, b[t])
+    c0g, c1g = c0[:2].clone().requires_grad_(), c1[:2].clone().requires_grad_()
+    torch.autograd.gradcheck(lambda a, b: axes_crossing(R0[:2], a, R1[:2], b, lateral=0.2)[:2], (c0g, c1g))
+
+
+def test_axes_crossing_input_errors():
+    R = torch.eye(2, dtype=torch.float64)
+    c = torch.zeros(2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="c0"):
+        axes_crossing(R, torch.zeros(3, dtype=torch.float64), R, c, lateral=0.1)
+    with pytest.raises(ValueError, match="R0, R1"):
+        axes_crossing(R, c, torch.eye(3, dtype=torch.float64), c, lateral=0.1)
+    with pytest.raises(ValueError, match="lateral"):
+        axes_crossing(R, c, R, c, lateral=0.0)
+    with pytest.raises(TypeError):
+        axes_crossing(R.float(), c, R, c, lateral=0.1)

@@ -12,6 +12,7 @@ from torch_artseg.io import Segmenter, extract_contour
 from torch_artseg.geometry.rotations import angle_to_matrix
 from torch_artseg.segmentation.criteria import SplitThresholds
 from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions, _rotation_spread
+from torch_artseg.tracking import GaussianState
 
 
 def _run(seq, frames):
@@ -736,15 +737,17 @@ def test_a_joint_whose_parts_stop_turning_is_established(still, stop):
         assert float(np.median(errs)) < (1.0 if stop == 30.0 else 3.0)
 
 
-@pytest.mark.parametrize("motion", [math.radians(6.0), None])
-def test_a_still_joint_that_turned_is_located_by_its_motion(motion):
+@pytest.mark.parametrize("motion,crossing", [(math.radians(6.0), None), (None, None), (None, 0.1)])
+def test_a_still_joint_that_turned_is_located_by_its_motion(motion, crossing):
     """A 27 degree bend that stops: 15 degrees after the split, less than
     joint_min_rotation, but enough for eq. (8) to place the joint better than the split's
-    kink does (a single frame's corner: about 1.6 px off here)."""
-    tr, errs = _still_run(_bend_then_hold(50, stop=27.0), 50, joint_still_motion=motion)
+    kink does (a single frame's corner: about 1.6 px off here). Established at the kink,
+    the joint is also brought back by where the parts' axes cross (``joint_crossing``,
+    on by default: 0.3 px)."""
+    tr, errs = _still_run(_bend_then_hold(50, stop=27.0), 50, joint_still_motion=motion, joint_crossing=crossing)
     assert tr.joints[0].established
     med = float(np.median(errs))
-    assert med < 0.6 if motion is not None else med > 1.0
+    assert med < 0.6 if (motion is not None or crossing is not None) else med > 1.0
 
 
 def test_rotation_spread_is_the_range_of_the_relative_turn():
@@ -995,3 +998,50 @@ def test_bend_check_skips_a_part_whose_baseline_is_a_misfit(monkeypatch):
     assert not tr._bending_explains(part, pts, w, report(0.1 * hw, turning=0.4), hw, None) and len(fits) == 2
     tr.options = TrackerOptions(bend_check_iterations=None)
     assert not tr._bending_explains(part, pts, w, report(0.1 * hw), hw, None) and len(fits) == 2
+
+
+def _wide_and_thin(radii, lengths, seed):
+    """A 2-link chain of a wide and a thin link, straight for 8 frames, then bending by 60
+    degrees over 25."""
+    a = np.radians(60.0) * _ramp(40, 8, 25)
+    return render_chain(lengths=list(lengths), radii=list(radii), joint_angles=a[:, None], base_xy=(60.0, 130.0),
+                        base_angle=-0.2, seed=seed)
+
+
+@pytest.mark.parametrize("radii,lengths,crossing", [((15.0, 7.0), (100.0, 50.0), 0.1),
+                                                    ((15.0, 7.0), (100.0, 50.0), None),
+                                                    ((7.0, 15.0), (50.0, 100.0), 0.1)])
+def test_the_joint_follows_the_axes_crossing_where_a_part_slides(radii, lengths, crossing):
+    """Where a wide link meets a thin one, the thin link's outline next to the joint lies
+    inside the wide part's round end and each part's fitted frame slides along its axis as
+    the bend hides and shows it; eq. (8) reads a slide as the joint moving with the part.
+    Measured where the two axes cross (``joint_crossing``), the joint does not move with a
+    slide: its median error 0.3-0.45 px on such chains, 1.0-1.1 px without."""
+    seq = _wide_and_thin(radii, lengths, seed=1)
+    tr, states = _track(seq, 40, joint_crossing=crossing)
+    errs = [float(np.linalg.norm(x.numpy() - seq.joints[st.frame, 0])) for st in states for _, x in st.joints]
+    assert len(tr.parts) == 2 and len(errs) >= 15
+    med = float(np.median(errs))
+    thin = min(radii)
+    if crossing is None:
+        assert med > 0.12 * thin
+    else:
+        assert med < 0.09 * thin
+
+
+def test_the_crossing_update_moves_the_joint_along_the_axes_only():
+    """One crossing update: the joint's coordinates along both axes move towards where the
+    axes cross; its coordinates across them do not move."""
+    tr = ArticulatedTracker()
+    Ra = angle_to_matrix(torch.tensor(0.2, dtype=torch.float64))
+    Rb = angle_to_matrix(torch.tensor(1.2, dtype=torch.float64))
+    J = torch.tensor([100.0, 80.0], dtype=torch.float64)
+    ca, cb = J - 30.0 * Ra[:, 1], J + 20.0 * Rb[:, 1]  # the axes cross at J: p_a = (0, 30), p_b = (0, -20)
+    x = torch.tensor([0.5, 33.0, -0.3, -18.0], dtype=torch.float64)
+    loose = GaussianState(x, 25.0 * torch.eye(4, dtype=torch.float64))  # 5 px: the crossing, about 1.3 px, wins
+    state = tr._crossing_update(loose, Ra, ca, Rb, cb, 10.0)
+    assert float(state.x[0]) == pytest.approx(0.5) and float(state.x[2]) == pytest.approx(-0.3)
+    assert abs(float(state.x[1]) - 30.0) < 0.25 * 3.0 and abs(float(state.x[3]) + 20.0) < 0.25 * 2.0
+    # parallel axes say nothing about where along them the joint is
+    same = tr._crossing_update(loose, Ra, ca, Ra, cb, 10.0)
+    torch.testing.assert_close(same.x, x)

@@ -55,7 +55,7 @@ from torch_artseg._checks import (
 )
 
 __all__ = ["JointSolution", "solve_joint", "joint_residuals", "JointEstimate", "solve_joint_map", "link_point_noise",
-           "RobustJointEstimate", "solve_joint_robust"]
+           "RobustJointEstimate", "solve_joint_robust", "AxesCrossing", "axes_crossing"]
 
 
 class JointSolution(NamedTuple):
@@ -533,3 +533,81 @@ def solve_joint_robust(
     residual = torch.where(pos, torch.where(pos, msq, torch.ones_like(msq)).sqrt(), torch.zeros_like(msq))
     whitened = ((w * est.mahalanobis.square()).sum(-1) / ws).sqrt()
     return RobustJointEstimate(est._replace(residual=residual), w, whitened)
+
+
+class AxesCrossing(NamedTuple):
+    """Result of :func:`axes_crossing`.
+
+    Attributes:
+        y0, y1: ``(...,)`` the crossing's coordinate along each part's axis (model ``y``)
+            from its frame's origin (world units).
+        covariance: ``(..., 2, 2)`` covariance of ``(y0, y1)`` for axes uncertain by
+            ``lateral`` across themselves.
+        sin_angle: ``(...,)`` sine of the angle between the axes, in ``[0, 1]``.
+        point: ``(..., d)`` world crossing point (in 3D the midpoint of the closest approach).
+    """
+
+    y0: Tensor
+    y1: Tensor
+    covariance: Tensor
+    sin_angle: Tensor
+    point: Tensor
+
+
+def axes_crossing(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *, lateral: Tensor | float,
+                  min_sin: float = 1e-3) -> AxesCrossing:
+    """Where two parts' axes cross: a joint between elongated parts lies on both axes.
+
+    Each part's axis is the line ``c + y R[:, 1]`` (model ``y``). In 2D two axes that are not
+    parallel cross at one point; in 3D this is their closest approach (for a hinge whose
+    axis meets both links' axes, a crossing). The crossing does not move when a part's
+    fitted frame slides along its own axis, which eq. 8 reads as the joint moving with it.
+    Its coordinates along the axes are uncertain by about ``lateral / sin(angle)``: the
+    covariance propagates ``lateral`` (isotropic, across each axis) through the
+    least-squares crossing, so it grows without bound as the axes become parallel.
+
+    Args:
+        R0, R1: ``(..., d, d)`` rotations (model frame -> world), d = 2 or 3.
+        c0, c1: ``(..., d)`` the frames' origins (world), on the axes.
+        lateral: standard deviation of each axis' position across itself (world units, > 0).
+        min_sin: keyword-only; below this sine of the angle the axes count as parallel and
+            the covariance is computed at ``min_sin`` (its coordinates are then meaningless:
+            test ``sin_angle``).
+
+    Returns:
+        :class:`AxesCrossing`.
+    """
+    for name, R in (("R0", R0), ("R1", R1)):
+        check_tensor(R, name)
+        check_floating(R, name)
+        check_shape(R, ("*", (2, 3), (2, 3)), name)
+    d = R0.shape[-1]
+    if R0.shape[-2] != d or R1.shape[-2:] != R0.shape[-2:]:
+        raise ValueError(f"R0, R1: expected square (..., d, d) rotations of one d, got {tuple(R0.shape)}, "
+                         f"{tuple(R1.shape)}")
+    check_shape(c0, ("*", d), "c0")
+    check_shape(c1, ("*", d), "c1")
+    check_same_device_dtype(R0, {"c0": c0, "R1": R1, "c1": c1}, "R0")
+    lat = torch.as_tensor(lateral, dtype=R0.dtype, device=R0.device)
+    if bool((lat <= 0).any()):
+        raise ValueError("lateral: expected a positive standard deviation")
+    u0, u1 = R0[..., :, 1], R1[..., :, 1]
+    b = (u0 * u1).sum(-1)
+    sin = (1.0 - b.square()).clamp_min(0.0).sqrt()
+    den = torch.maximum(sin, torch.full_like(sin, min_sin)).square()
+    w = c0 - c1
+    e0, e1 = (u0 * w).sum(-1), (u1 * w).sum(-1)
+    # minimise |c0 + y0 u0 - c1 - y1 u1|^2: [[1, -b], [-b, 1]] (y0, y1) = (-e0, e1)
+    y0 = (b * e1 - e0) / den
+    y1 = (e1 - b * e0) / den
+    point = 0.5 * (c0 + y0.unsqueeze(-1) * u0 + c1 + y1.unsqueeze(-1) * u1)
+    # d(y0, y1)/d(c0, c1) = G^-1 A^T [-I, I] with A = [u0, -u1]; the lateral noise of each
+    # axis is lat^2 (I - u u^T): cov = lat^2 G^-1 A^T (P0 + P1) A G^-1
+    eye = torch.eye(d, dtype=R0.dtype, device=R0.device)
+    P = 2.0 * eye - u0.unsqueeze(-1) * u0.unsqueeze(-2) - u1.unsqueeze(-1) * u1.unsqueeze(-2)
+    A = torch.stack([u0, -u1], -1)  # (..., d, 2)
+    one = torch.ones_like(b)
+    Ginv = torch.stack([torch.stack([one, b], -1), torch.stack([b, one], -1)], -2) / den[..., None, None]
+    J = Ginv @ A.transpose(-1, -2)
+    cov = lat.square()[..., None, None] * (J @ P @ J.transpose(-1, -2))
+    return AxesCrossing(y0, y1, 0.5 * (cov + cov.transpose(-1, -2)), sin, point)

@@ -51,7 +51,7 @@ from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_up
 from ..tracking.gating import chi2_quantile
 from .criteria import (CriteriaReport, SplitThresholds, evaluate_split, kink_profile, kink_threshold, is_misfit,
                        strongest_kink)
-from .joints import JointEstimate, link_point_noise, solve_joint_robust
+from .joints import JointEstimate, axes_crossing, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
@@ -164,7 +164,18 @@ class TrackerOptions:
     of a part whose both ends are joints (a middle link: only the joints locate it there);
     joint_axis_prior: standard deviation (half-widths) of the prior that holds a joint near
     both parts' centrelines (None: no prior; it matters only where the motion leaves the
-    joint poorly determined, e.g. little relative rotation). restart_joint_history: when
+    joint poorly determined, e.g. little relative rotation). joint_crossing /
+    joint_crossing_min_sin / joint_slide_noise: an established joint's coordinates along
+    both parts' axes are also measured each frame where the axes cross
+    (:func:`~torch_artseg.segmentation.joints.axes_crossing`), each axis uncertain by
+    joint_crossing half-widths across itself (default 0.1; None: not measured), in frames
+    where the sine of the angle between the axes is at least joint_crossing_min_sin
+    (default 0.25, about 14 degrees), after a random walk of joint_slide_noise half-widths
+    (default 0.05) along the axes: a part's fitted frame slides along its axis as its
+    neighbour hides and shows its end (a thin link's outline next to the joint lies inside
+    a wide link's round end), which eq. (8) reads as the joint moving with it, and the
+    crossing does not move with a slide (on the 24 chains of mixed link widths of
+    ``experiments/sizes.py``, joints within 2.5 px 28 -> 34 of 36). restart_joint_history: when
     a part splits, its established joints are solved again from the frames after the split,
     held loosely (joint_resplit_noise half-widths, default 10: barely; 0.5 kept much of the
     parent's bias on 3-link chains) to their estimate; a joint not yet established
@@ -246,6 +257,9 @@ class TrackerOptions:
     joint_noise: float = 0.1
     joint_axial_noise: float = 1.0
     joint_axis_prior: float | None = 0.15
+    joint_crossing: float | None = 0.1
+    joint_crossing_min_sin: float = 0.25
+    joint_slide_noise: float = 0.05
     restart_joint_history: bool = True
     joint_resplit_noise: float = 10.0
     joint_settle_frames: int = 5
@@ -1457,6 +1471,22 @@ class ArticulatedTracker:
         o = self.options
         return o.joint_settle_scale ** 2 if age < o.joint_settle_frames else 1.0
 
+    def _crossing_update(self, state: GaussianState, Ra: Tensor, ca: Tensor, Rb: Tensor, cb: Tensor,
+                         hw: float) -> GaussianState:
+        """The joint's coordinates along both parts' axes ``(p_a[1], p_b[1])`` measured
+        where the axes cross (:func:`~torch_artseg.segmentation.joints.axes_crossing`, each
+        axis uncertain by ``joint_crossing`` half-widths across itself), after a random walk
+        of ``joint_slide_noise`` half-widths along them. ``Ra, Rb (2, 2)``, ``ca, cb (2,)``:
+        the joint's zone frames this frame; ``hw``: the smaller half-width."""
+        o = self.options
+        cr = axes_crossing(Ra, ca, Rb, cb, lateral=o.joint_crossing * hw)
+        if float(cr.sin_angle) < o.joint_crossing_min_sin:
+            return state
+        H = torch.zeros(2, 4, dtype=ca.dtype, device=ca.device)
+        H[0, 1] = H[1, 3] = 1.0
+        P = state.P + torch.diag(H.sum(0)) * (o.joint_slide_noise * hw) ** 2
+        return ekf_update(GaussianState(state.x, P), torch.stack([cr.y0, cr.y1]), None, cr.covariance, H=H).state
+
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
         """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold
         enough relative rotation (or with ``prior``, the joint's estimate before its part
@@ -1569,4 +1599,6 @@ class ArticulatedTracker:
             pred = GaussianState(j.state.x, j.state.P + Q)
             res = ekf_update(pred, z, None, Rm, H=H)
             j.state = res.state
+            if o.joint_crossing is not None:
+                j.state = self._crossing_update(j.state, Ra[0], ca[0], Rb[0], cb[0], hw)
             j.p_a, j.p_b = j.state.x[:2], j.state.x[2:]

@@ -79,7 +79,7 @@ from ..geometry.deformations import _sinc_versinc, piecewise_bend
 from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params
 from ..tracking.ekf import GaussianState, ekf_update
-from .joints import JointSolution, solve_joint
+from .joints import JointSolution, axes_crossing, solve_joint
 from .tracker import SplitEvent, reattach_joint_end
 
 __all__ = [
@@ -900,8 +900,15 @@ class Tracker3DOptions:
     axes). joint_ridge: ridge towards the kink point; joint_axis_prior: extra weight
     pulling the joint towards the parts' axes (:func:`solve_axis_joint`; 0: the plain
     :func:`~torch_artseg.segmentation.joints.solve_joint` estimate). joint_noise: the
-    Kalman filter's measurement noise. joint_stiffness: point-to-point constraint
-    stiffness per unit of data weight.
+    Kalman filter's measurement noise. joint_crossing / joint_crossing_min_sin /
+    joint_slide_noise: an established joint's coordinates along both parts' axes are
+    also measured where the axes come closest
+    (:func:`~torch_artseg.segmentation.joints.axes_crossing`; each axis uncertain by
+    joint_crossing half-widths across itself, None: not measured), in frames whose axes
+    make an angle of sine at least joint_crossing_min_sin, after a random walk of
+    joint_slide_noise half-widths along the axes (a part's frame slides along its axis;
+    as in :class:`~torch_artseg.segmentation.tracker.TrackerOptions`). joint_stiffness:
+    point-to-point constraint stiffness per unit of data weight.
     """
 
     max_points: int = 1500
@@ -930,6 +937,9 @@ class Tracker3DOptions:
     joint_axis_prior: float = 0.1
     joint_noise: float = 0.1
     joint_stiffness: float = 0.02
+    joint_crossing: float | None = 0.1
+    joint_crossing_min_sin: float = 0.25
+    joint_slide_noise: float = 0.05
     bending_stiffness: float = 0.0
     min_zone: float = 0.5
     zone_stiffness: float = 10.0
@@ -1665,9 +1675,28 @@ class ArticulatedTracker3D:
                 j.state = axis_joint_update(j.state, Ra[0], ca[0], Rb[0], cb[0], prior=prior,
                                             noise=o.joint_noise * hw, ridge=o.joint_ridge,
                                             axis_weight=o.joint_axis_prior, process_noise=1e-3 * hw)
+                if o.joint_crossing is not None:
+                    j.state = self._crossing_update(j.state, Ra[0], ca[0], Rb[0], cb[0], hw)
                 j.p_a, j.p_b = j.state.x[:3], j.state.x[3:]
                 if j.window_start is not None:
                     self._reestimate(j, hw)
+
+    def _crossing_update(self, state: GaussianState, Ra: Tensor, ca: Tensor, Rb: Tensor, cb: Tensor,
+                         hw: float) -> GaussianState:
+        """The joint's coordinates along both parts' axes measured where the axes cross
+        (:func:`~torch_artseg.segmentation.joints.axes_crossing`, each axis uncertain by
+        ``joint_crossing`` half-widths), after a random walk of ``joint_slide_noise``
+        half-widths along them: a part's fitted frame slides along its axis as its
+        neighbour hides and shows its end, which eq. 8 reads as the joint moving with it."""
+        o = self.options
+        cr = axes_crossing(Ra, ca, Rb, cb, lateral=o.joint_crossing * hw)
+        if float(cr.sin_angle) < o.joint_crossing_min_sin:
+            return state
+        kw = dict(dtype=ca.dtype, device=ca.device)
+        H = torch.zeros(2, 6, **kw)
+        H[0, 1] = H[1, 4] = 1.0
+        P = state.P + torch.diag(H.sum(0)) * (o.joint_slide_noise * hw) ** 2
+        return ekf_update(GaussianState(state.x, P), torch.stack([cr.y0, cr.y1]), None, cr.covariance, H=H).state
 
     def _solve(self, j: Joint3D, frames: list, hw: float, prior: tuple) -> bool:
         """Least-squares joint (seed eq. 8) over ``frames`` once their relative rotation
