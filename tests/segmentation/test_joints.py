@@ -498,3 +498,32 @@ def test_axes_crossing_input_errors():
         axes_crossing(R, c, R, c, lateral=0.0)
     with pytest.raises(TypeError):
         axes_crossing(R.float(), c, R, c, lateral=0.1)
+
+
+def test_crossing_update_3d_moves_only_the_coordinates_along_the_axes():
+    from torch_artseg.segmentation.joints import crossing_update
+    from torch_artseg.tracking import GaussianState
+
+    R0 = rot3(torch.tensor([0.2, -0.4, 0.1], dtype=torch.float64))
+    R1 = R0 @ rot3(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    J = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    c0, c1 = J - 2.0 * R0[:, 1], J + 1.5 * R1[:, 1]  # on the axes: p0 = (0, 2, 0), p1 = (0, -1.5, 0)
+    x = torch.tensor([0.05, 2.4, -0.02, 0.03, -1.2, 0.01], dtype=torch.float64)
+    st = crossing_update(GaussianState(x, torch.eye(6, dtype=torch.float64)), R0, c0, R1, c1, lateral=0.05,
+                         slide=0.1)
+    across = [0, 2, 3, 5]
+    torch.testing.assert_close(st.x[across], x[across])
+    assert abs(float(st.x[1]) - 2.0) < 0.05 and abs(float(st.x[4]) + 1.5) < 0.05
+    assert float(st.P[1, 1]) < 0.01  # the crossing (about 0.06 here) now holds them
+    # a larger slide noise forgets the state faster: the same with a tight state
+    tight = GaussianState(x, 1e-4 * torch.eye(6, dtype=torch.float64))
+    a = crossing_update(tight, R0, c0, R1, c1, lateral=0.05, slide=0.0)
+    b = crossing_update(tight, R0, c0, R1, c1, lateral=0.05, slide=0.2)
+    assert abs(float(a.x[1]) - 2.4) < 0.02 and abs(float(b.x[1]) - 2.0) < 0.05
+    # parallel axes: unchanged; bad arguments
+    assert crossing_update(tight, R0, c0, R0, c1, lateral=0.05, slide=0.1) is tight
+    with pytest.raises(ValueError, match="slide"):
+        crossing_update(tight, R0, c0, R1, c1, lateral=0.05, slide=-1.0)
+    with pytest.raises(ValueError, match="state.x"):
+        crossing_update(GaussianState(x[:4], torch.eye(4, dtype=torch.float64)), R0, c0, R1, c1, lateral=0.05,
+                        slide=0.1)

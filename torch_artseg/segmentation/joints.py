@@ -53,9 +53,10 @@ from torch_artseg._checks import (
     check_shape,
     check_tensor,
 )
+from torch_artseg.tracking.ekf import GaussianState, ekf_update
 
 __all__ = ["JointSolution", "solve_joint", "joint_residuals", "JointEstimate", "solve_joint_map", "link_point_noise",
-           "RobustJointEstimate", "solve_joint_robust", "AxesCrossing", "axes_crossing"]
+           "RobustJointEstimate", "solve_joint_robust", "AxesCrossing", "axes_crossing", "crossing_update"]
 
 
 class JointSolution(NamedTuple):
@@ -611,3 +612,41 @@ def axes_crossing(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *, lateral: Te
     J = Ginv @ A.transpose(-1, -2)
     cov = lat.square()[..., None, None] * (J @ P @ J.transpose(-1, -2))
     return AxesCrossing(y0, y1, 0.5 * (cov + cov.transpose(-1, -2)), sin, point)
+
+
+def crossing_update(state: GaussianState, R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *,
+                    lateral: float, slide: float, min_sin: float = 0.25) -> GaussianState:
+    """One Kalman update of a joint ``x = (p0, p1)`` (each in its part's frame, model ``y``
+    along the part's axis) with where the two parts' axes cross in this frame.
+
+    The measurement is ``(p0[1], p1[1]) = (y0, y1)`` of :func:`axes_crossing` with its
+    covariance; before it, ``p0[1]`` and ``p1[1]`` take a random walk of standard deviation
+    ``slide``: a part's fitted frame slides along its axis (the data at its end change as
+    its neighbour hides and shows it), which eq. 8 reads as the joint moving with it,
+    while the crossing does not move with a slide. The coordinates across the axes are not
+    measured. Frames whose axes make an angle of sine below ``min_sin`` leave the state
+    unchanged (the crossing is then barely determined).
+
+    Args:
+        state: ``GaussianState(x (2 d,), P (2 d, 2 d))``.
+        R0, R1: ``(d, d)`` rotations (model frame -> world) of the two parts' frames.
+        c0, c1: ``(d,)`` their origins (world), on the parts' axes.
+        lateral: keyword-only standard deviation of each axis across itself (world units, > 0).
+        slide: keyword-only standard deviation of the random walk along the axes (>= 0).
+        min_sin: keyword-only, default 0.25 (about 14 degrees).
+
+    Returns:
+        The updated :class:`~torch_artseg.tracking.ekf.GaussianState`.
+    """
+    if not slide >= 0:
+        raise ValueError(f"slide: expected >= 0, got {slide}")
+    d = R0.shape[-1]
+    check_shape(R0, (d, d), "R0")
+    check_shape(state.x, (2 * d,), "state.x")
+    cr = axes_crossing(R0, c0, R1, c1, lateral=lateral)
+    if float(cr.sin_angle) < min_sin:
+        return state
+    H = torch.zeros(2, 2 * d, dtype=c0.dtype, device=c0.device)
+    H[0, 1] = H[1, d + 1] = 1.0
+    P = state.P + torch.diag(H.sum(0)) * slide ** 2
+    return ekf_update(GaussianState(state.x, P), torch.stack([cr.y0, cr.y1]), None, cr.covariance, H=H).state

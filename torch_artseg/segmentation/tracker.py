@@ -51,7 +51,7 @@ from ..tracking.ekf import GaussianState, constant_velocity, ekf_predict, ekf_up
 from ..tracking.gating import chi2_quantile
 from .criteria import (CriteriaReport, SplitThresholds, evaluate_split, kink_profile, kink_threshold, is_misfit,
                        strongest_kink)
-from .joints import JointEstimate, axes_crossing, link_point_noise, solve_joint_robust
+from .joints import JointEstimate, crossing_update, link_point_noise, solve_joint_robust
 
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
@@ -1479,13 +1479,8 @@ class ArticulatedTracker:
         of ``joint_slide_noise`` half-widths along them. ``Ra, Rb (2, 2)``, ``ca, cb (2,)``:
         the joint's zone frames this frame; ``hw``: the smaller half-width."""
         o = self.options
-        cr = axes_crossing(Ra, ca, Rb, cb, lateral=o.joint_crossing * hw)
-        if float(cr.sin_angle) < o.joint_crossing_min_sin:
-            return state
-        H = torch.zeros(2, 4, dtype=ca.dtype, device=ca.device)
-        H[0, 1] = H[1, 3] = 1.0
-        P = state.P + torch.diag(H.sum(0)) * (o.joint_slide_noise * hw) ** 2
-        return ekf_update(GaussianState(state.x, P), torch.stack([cr.y0, cr.y1]), None, cr.covariance, H=H).state
+        return crossing_update(state, Ra, ca, Rb, cb, lateral=o.joint_crossing * hw,
+                               slide=o.joint_slide_noise * hw, min_sin=o.joint_crossing_min_sin)
 
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
         """The joint from its recorded frames (robust MAP, seed eq. 8) when they hold

@@ -79,7 +79,7 @@ from ..geometry.deformations import _sinc_versinc, piecewise_bend
 from ..geometry.rotations import matrix_to_quaternion
 from ..models.part import GlobalDeformation, PartModel, PartParams, Pose, Shape, cat_params
 from ..tracking.ekf import GaussianState, ekf_update
-from .joints import JointSolution, axes_crossing, solve_joint
+from .joints import JointSolution, crossing_update, solve_joint
 from .tracker import SplitEvent, reattach_joint_end
 
 __all__ = [
@@ -1689,14 +1689,8 @@ class ArticulatedTracker3D:
         half-widths along them: a part's fitted frame slides along its axis as its
         neighbour hides and shows its end, which eq. 8 reads as the joint moving with it."""
         o = self.options
-        cr = axes_crossing(Ra, ca, Rb, cb, lateral=o.joint_crossing * hw)
-        if float(cr.sin_angle) < o.joint_crossing_min_sin:
-            return state
-        kw = dict(dtype=ca.dtype, device=ca.device)
-        H = torch.zeros(2, 6, **kw)
-        H[0, 1] = H[1, 4] = 1.0
-        P = state.P + torch.diag(H.sum(0)) * (o.joint_slide_noise * hw) ** 2
-        return ekf_update(GaussianState(state.x, P), torch.stack([cr.y0, cr.y1]), None, cr.covariance, H=H).state
+        return crossing_update(state, Ra, ca, Rb, cb, lateral=o.joint_crossing * hw,
+                               slide=o.joint_slide_noise * hw, min_sin=o.joint_crossing_min_sin)
 
     def _solve(self, j: Joint3D, frames: list, hw: float, prior: tuple) -> bool:
         """Least-squares joint (seed eq. 8) over ``frames`` once their relative rotation
