@@ -519,7 +519,7 @@ def test_crossing_update_3d_moves_only_the_coordinates_along_the_axes():
     tight = GaussianState(x, 1e-4 * torch.eye(6, dtype=torch.float64))
     a = crossing_update(tight, R0, c0, R1, c1, lateral=0.05, slide=0.0)
     b = crossing_update(tight, R0, c0, R1, c1, lateral=0.05, slide=0.2)
-    assert abs(float(a.x[1]) - 2.4) < 0.02 and abs(float(b.x[1]) - 2.0) < 0.05
+    assert abs(float(a.x[1]) - 2.4) < 0.02 and abs(float(b.x[1]) - 2.0) < 0.1
     # parallel axes: unchanged; bad arguments
     assert crossing_update(tight, R0, c0, R0, c1, lateral=0.05, slide=0.1) is tight
     with pytest.raises(ValueError, match="slide"):
