@@ -1660,9 +1660,17 @@ class ArticulatedTracker3D:
             prior = j.prior if j.prior is not None else (j.p_a, j.p_b)
             if not j.established:
                 # all frames so far, else the recent ones (early frames may be inconsistent)
-                if self._solve(j, j.frames, hw, prior) or (
-                        len(j.frames) > o.joint_window and self._solve(j, j.frames[-o.joint_window:], hw, prior)):
-                    j.established_frame = t
+                tries = [j.frames] + ([j.frames[-o.joint_window:]] if len(j.frames) > o.joint_window else [])
+                for frames in tries:
+                    if self._solve(j, frames, hw, prior):
+                        j.established_frame = t
+                        if o.joint_crossing is not None:
+                            # the axes' crossings in the frames that located it, as the
+                            # filter takes them from now on
+                            for Ra_, ca_, Rb_, cb_ in frames:
+                                j.state = self._crossing_update(j.state, Ra_, ca_, Rb_, cb_, hw)
+                            j.p_a, j.p_b = j.state.x[:3], j.state.x[3:]
+                        break
             else:
                 if j.state is None:
                     sigma2 = (o.joint_noise * hw) ** 2
