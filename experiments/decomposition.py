@@ -21,7 +21,8 @@ runs a small subset; ``--heldout`` runs seeds never used while developing the tr
 (``experiments/out/decomposition_heldout.csv``); ``--boxes`` runs arms of rectangular links,
 a shape family the tracker was not developed on (``experiments/out/decomposition_boxes.csv``);
 ``--widths`` runs 3-link chains whose links differ strongly in width (thin next to wide,
-``experiments/out/decomposition_widths.csv``);
+``experiments/out/decomposition_widths.csv``); ``--four`` runs 4-link chains
+(``experiments/out/decomposition_four.csv``);
 ``--scale K`` renders the chains K times larger (joint errors stay in the larger image's pixels);
 ``--noise S`` renders with sensor noise of S grey levels (default 4). ``--border F`` crops each
 sequence so that its base link runs out of the image at F of its length
@@ -138,6 +139,14 @@ def box_sequences(noise: float = 4.0 / 255.0):
         yield f"box3_s{s}", box_arm(3, seed=s, noise_sigma=noise)
 
 
+def four_link_sequences(noise: float = 4.0 / 255.0):
+    """4-link random chains (lengths 50-100 px, radii 7-15 px, 320x240), seeds 0-11: each
+    part born of a split is monitored again, so the chain is found one split at a time
+    (three splits). None of them was used while developing the tracker."""
+    for s in range(12):
+        yield f"chain4_s{s}", random_chain(4, seed=s, noise_sigma=noise)
+
+
 #: Width patterns of :func:`width_sequences` (thin, mid, wide: radii 7.5, 11, 14.5 px).
 WIDTH_PATTERNS = {"twt": (7.5, 14.5, 7.5), "wtw": (14.5, 7.5, 14.5), "up": (7.5, 11.0, 14.5),
                   "down": (14.5, 11.0, 7.5), "tww": (7.5, 14.5, 14.5), "wwt": (14.5, 14.5, 7.5)}
@@ -209,6 +218,8 @@ def main(argv=None) -> int:
                     help="run the held-out seeds instead (writes experiments/out/decomposition_heldout.csv)")
     ap.add_argument("--boxes", action="store_true",
                     help="run the rectangular-link arms instead (writes experiments/out/decomposition_boxes.csv)")
+    ap.add_argument("--four", action="store_true",
+                    help="run 4-link chains instead (writes experiments/out/decomposition_four.csv)")
     ap.add_argument("--widths", action="store_true",
                     help="run 3-link chains of strongly unequal link widths instead "
                          "(writes experiments/out/decomposition_widths.csv)")
@@ -234,6 +245,7 @@ def main(argv=None) -> int:
     rows = []
     noise = args.noise / 255.0
     seqs = (box_sequences(noise) if args.boxes else width_sequences(noise) if args.widths
+            else four_link_sequences(noise) if args.four
             else heldout_sequences(noise) if args.heldout else sequences(args.quick, noise))
     for name, seq in seqs:
         if args.scale != 1.0:
@@ -250,6 +262,7 @@ def main(argv=None) -> int:
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     stem = ("decomposition_boxes" if args.boxes else "decomposition_widths" if args.widths
+            else "decomposition_four" if args.four
             else "decomposition_heldout" if args.heldout else "decomposition")
     if args.scale != 1.0:
         stem += f"_x{args.scale:g}"

@@ -165,6 +165,25 @@ def test_three_link_finger_parts_and_both_joints():
     assert all(float(meds[jid][k]) < 2.5 for jid, k in best.items())
 
 
+def test_four_link_chain_parts_and_joints():
+    """Each new part is monitored again (DESIGN.md §3), so a 4-link chain ends in 4 parts:
+    three splits, three joints, each matching a different true joint within 2.5 px median
+    (two middle links, located along their axes only by their joints)."""
+    from torch_artseg.data import random_chain
+    seq = random_chain(4, seed=1)
+    tr, states = _run(seq, seq.n_frames)
+    assert len(tr.parts) == 4 and len(tr.splits) == 3
+    errs = {}
+    for s in states:
+        for j, x in s.joints:
+            errs.setdefault(j.id, []).append(np.linalg.norm(seq.joints[s.frame] - x.numpy(), axis=-1))
+    assert len(errs) == 3, "all three joints must be established"
+    meds = {jid: np.median(np.stack(v), axis=0) for jid, v in errs.items()}
+    best = {jid: int(np.argmin(m)) for jid, m in meds.items()}
+    assert sorted(best.values()) == [0, 1, 2]
+    assert all(float(meds[jid][k]) < 2.5 for jid, k in best.items()), meds
+
+
 def test_joint_noise_is_axial_for_a_middle_link():
     from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
     from torch_artseg.segmentation.tracker import Joint, Part
