@@ -1064,3 +1064,11 @@ def test_the_crossing_update_moves_the_joint_along_the_axes_only():
     # parallel axes say nothing about where along them the joint is
     same = tr._crossing_update(loose, Ra, ca, Ra, cb, 10.0)
     torch.testing.assert_close(same.x, x)
+    # parts that fit their data to 5 px (half a half-width) know their axes no better:
+    # the same crossing moves the joint less, and not at all across the axes
+    misfit = tr._crossing_update(loose, Ra, ca, Rb, cb, 10.0, fit=5.0)
+    assert float(misfit.x[0]) == pytest.approx(0.5) and float(misfit.x[2]) == pytest.approx(-0.3)
+    assert abs(float(misfit.x[1]) - 30.0) > abs(float(state.x[1]) - 30.0) + 0.5
+    assert abs(float(misfit.x[1]) - 33.0) > 0.5  # still pulled towards the crossing
+    # a fit within joint_crossing half-widths (1 px here) changes nothing
+    torch.testing.assert_close(tr._crossing_update(loose, Ra, ca, Rb, cb, 10.0, fit=0.8).x, state.x)

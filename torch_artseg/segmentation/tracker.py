@@ -168,7 +168,10 @@ class TrackerOptions:
     joint_crossing_min_sin / joint_slide_noise: an established joint's coordinates along
     both parts' axes are also measured each frame where the axes cross
     (:func:`~torch_artseg.segmentation.joints.axes_crossing`), each axis uncertain by
-    joint_crossing half-widths across itself (default 0.1; None: not measured), in frames
+    joint_crossing half-widths across itself (default 0.1; None: not measured), or by the
+    two parts' larger error of fit in this frame where that is more (an axis is known no
+    better than its part fits its data: a middle link lagging behind a fast swing fits to
+    2-3 px, and its crossings, taken at 0.1 half-widths, held it there), in frames
     where the sine of the angle between the axes is at least joint_crossing_min_sin
     (default 0.25, about 14 degrees), after a random walk of joint_slide_noise half-widths
     (default 0.05) along the axes: a part's fitted frame slides along its axis as its
@@ -1472,14 +1475,15 @@ class ArticulatedTracker:
         return o.joint_settle_scale ** 2 if age < o.joint_settle_frames else 1.0
 
     def _crossing_update(self, state: GaussianState, Ra: Tensor, ca: Tensor, Rb: Tensor, cb: Tensor,
-                         hw: float) -> GaussianState:
+                         hw: float, *, fit: float = 0.0) -> GaussianState:
         """The joint's coordinates along both parts' axes ``(p_a[1], p_b[1])`` measured
         where the axes cross (:func:`~torch_artseg.segmentation.joints.axes_crossing`, each
-        axis uncertain by ``joint_crossing`` half-widths across itself), after a random walk
-        of ``joint_slide_noise`` half-widths along them. ``Ra, Rb (2, 2)``, ``ca, cb (2,)``:
+        axis uncertain by ``joint_crossing`` half-widths across itself, or by ``fit``, the
+        parts' larger error of fit in pixels, where that is more), after a random walk of
+        ``joint_slide_noise`` half-widths along them. ``Ra, Rb (2, 2)``, ``ca, cb (2,)``:
         the joint's zone frames this frame; ``hw``: the smaller half-width."""
         o = self.options
-        return crossing_update(state, Ra, ca, Rb, cb, lateral=o.joint_crossing * hw,
+        return crossing_update(state, Ra, ca, Rb, cb, lateral=max(o.joint_crossing * hw, fit),
                                slide=o.joint_slide_noise * hw, min_sin=o.joint_crossing_min_sin)
 
     def _solve_history(self, j: Joint, prior: GaussianState | None = None) -> JointEstimate | None:
@@ -1595,5 +1599,7 @@ class ArticulatedTracker:
             res = ekf_update(pred, z, None, Rm, H=H)
             j.state = res.state
             if o.joint_crossing is not None:
-                j.state = self._crossing_update(j.state, Ra[0], ca[0], Rb[0], cb[0], hw)
+                fit = max(pa.rms_history[-1] if pa.rms_history else 0.0,
+                          pb.rms_history[-1] if pb.rms_history else 0.0)
+                j.state = self._crossing_update(j.state, Ra[0], ca[0], Rb[0], cb[0], hw, fit=fit)
             j.p_a, j.p_b = j.state.x[:2], j.state.x[2:]
