@@ -20,7 +20,7 @@ demo: $(STAMP)
 
 # pytest exits 5 when it collected no tests: that is a failure here too.
 test: $(STAMP)
-	$(PY) -m pytest -q; rc=$$?; \
+	$(PY) -m pytest -q -n auto; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 clean:
