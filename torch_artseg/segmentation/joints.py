@@ -53,6 +53,7 @@ from torch_artseg._checks import (
     check_shape,
     check_tensor,
 )
+from torch_artseg._ops import dot
 from torch_artseg.tracking.ekf import GaussianState, ekf_update
 
 __all__ = ["JointSolution", "solve_joint", "joint_residuals", "JointEstimate", "solve_joint_map", "link_point_noise",
@@ -593,11 +594,11 @@ def axes_crossing(R0: Tensor, c0: Tensor, R1: Tensor, c1: Tensor, *, lateral: Te
     if bool((lat <= 0).any()):
         raise ValueError("lateral: expected a positive standard deviation")
     u0, u1 = R0[..., :, 1], R1[..., :, 1]
-    b = (u0 * u1).sum(-1)
+    b = dot(u0, u1)
     sin = (1.0 - b.square()).clamp_min(0.0).sqrt()
     den = torch.maximum(sin, torch.full_like(sin, min_sin)).square()
     w = c0 - c1
-    e0, e1 = (u0 * w).sum(-1), (u1 * w).sum(-1)
+    e0, e1 = dot(u0, w), dot(u1, w)
     # minimise |c0 + y0 u0 - c1 - y1 u1|^2: [[1, -b], [-b, 1]] (y0, y1) = (-e0, e1)
     y0 = (b * e1 - e0) / den
     y1 = (e1 - b * e0) / den
