@@ -244,9 +244,12 @@ def main(argv=None) -> int:
     root = Path(args.out)
     rows = []
     noise = args.noise / 255.0
-    seqs = (box_sequences(noise) if args.boxes else width_sequences(noise) if args.widths
-            else four_link_sequences(noise) if args.four
-            else heldout_sequences(noise) if args.heldout else sequences(args.quick, noise))
+    # the first of these flags given picks the set and its CSV stem
+    sets = {"boxes": box_sequences, "widths": width_sequences, "four": four_link_sequences,
+            "heldout": heldout_sequences}
+    flag = next((f for f in sets if getattr(args, f)), None)
+    seqs = sets[flag](noise) if flag else sequences(args.quick, noise)
+    stem = f"decomposition_{flag}" if flag else "decomposition"
     for name, seq in seqs:
         if args.scale != 1.0:
             if name.startswith("rod"):
@@ -261,9 +264,6 @@ def main(argv=None) -> int:
         row = result_row(name, seq, run_dir / "result", res)
         rows.append(row)
         print(", ".join(f"{k}={v}" for k, v in row.items()), flush=True)
-    stem = ("decomposition_boxes" if args.boxes else "decomposition_widths" if args.widths
-            else "decomposition_four" if args.four
-            else "decomposition_heldout" if args.heldout else "decomposition")
     if args.scale != 1.0:
         stem += f"_x{args.scale:g}"
     if args.noise != 4.0:
