@@ -1072,3 +1072,44 @@ def test_the_crossing_update_moves_the_joint_along_the_axes_only():
     assert abs(float(misfit.x[1]) - 33.0) > 0.5  # still pulled towards the crossing
     # a fit within joint_crossing half-widths (1 px here) changes nothing
     torch.testing.assert_close(tr._crossing_update(loose, Ra, ca, Rb, cb, 10.0, fit=0.8).x, state.x)
+
+
+def test_a_part_that_has_lost_its_link_does_not_measure_its_joint():
+    """A part whose error of fit is beyond ``joint_lost_fit`` half-widths counts for its
+    joints as coasting: its frame is not seen and does not update the established joint
+    (in frames not known to be occluded)."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint, Part
+    from torch_artseg.tracking import GaussianState
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def params(x, y, angle):
+        return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.tensor([angle], dtype=d)),
+                          Shape(one, one * 10.0, one * 40.0, None, one * 0.5),
+                          GlobalDeformation(0 * one, 0 * one, -14.0 * one, 14.0 * one), None)
+
+    def run(rms_b, lost_fit, occluded=False):
+        tr = ArticulatedTracker(options=TrackerOptions(joint_lost_fit=lost_fit))
+        a, b = Part(1, None, 0, params(0.0, -40.0, 0.0)), Part(2, None, 0, params(3.0, 42.0, 0.3))
+        a.rms_history, b.rms_history = [1.0] * 10, [1.0] * 9 + [rms_b]
+        tr.parts = [a, b]
+        j = Joint(1, 1, 2, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d),
+                  established_frame=0, side_a=0, side_b=0)
+        j.state = GaussianState(torch.cat([j.p_a, j.p_b]), torch.eye(4, dtype=d))
+        tr.joints = [j]
+        x0 = j.state.x.clone()
+        tr._update_joints(10, occluded=occluded)
+        return j.seen[-1], bool((j.state.x - x0).abs().max() > 1e-6)
+
+    hw = 10.0
+    assert run(0.4 * hw, 0.5) == (True, True)  # fits its link: the frame measures the joint
+    assert run(0.6 * hw, 0.5) == (False, False)  # beyond half a half-width: it does not
+    assert run(0.6 * hw, 0.7) == (True, True)
+    # behind a known occluder the error of fit counts the occluder's cut: the joint is
+    # updated as before (and, as in every occluded frame, not located)
+    assert run(0.6 * hw, 0.5, occluded=True) == (False, True)
+    assert run(5.0 * hw, None) == (True, True)  # None: every fitted frame counts
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="joint_lost_fit"):
+            TrackerOptions(joint_lost_fit=bad)

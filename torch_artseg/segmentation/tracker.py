@@ -185,7 +185,14 @@ class TrackerOptions:
     keeps its earlier frames for how far it has turned, but only the frames after the split
     locate it (default True; False: keep every joint's history). The parent's zone frame
     that carried a joint need not have moved rigidly with the child (its bending zone may
-    hold the next joint). joint_settle_frames /
+    hold the next joint). joint_lost_fit: a part whose error of fit in a frame is beyond
+    joint_lost_fit half-widths (default 0.5; None: every frame counts) counts for its
+    joints as a coasting part there, in frames not known to be occluded: the frame
+    neither locates a joint nor updates an established one. Such a fit has not found its
+    link: a part born of a split while the next joint was bending too spans both links,
+    and its frame follows neither (a 3-link chain whose two joints bend 50 degrees in 6
+    frames: the first joint, located from those frames, was established 11 px off and
+    went to 28 px). joint_settle_frames /
     joint_settle_scale: in the younger part's first joint_settle_frames frames (default 5)
     its pose is still settling after its split; the joint's noise there is
     joint_settle_scale times larger (default 3; 1: no difference).
@@ -265,6 +272,7 @@ class TrackerOptions:
     joint_slide_noise: float = 0.05
     restart_joint_history: bool = True
     joint_resplit_noise: float = 10.0
+    joint_lost_fit: float | None = 0.5
     joint_settle_frames: int = 5
     joint_settle_scale: float = 3.0
     joint_still_frames: int | None = 10
@@ -315,6 +323,9 @@ class TrackerOptions:
             if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
                                       and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected None or a finite number >= 0, got {v!r}")
+        v = self.joint_lost_fit
+        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ValueError(f"joint_lost_fit: expected None or a finite number > 0, got {v!r}")
         v = self.joint_still_frames
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
             raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
@@ -1548,6 +1559,18 @@ class ArticulatedTracker:
         x = torch.cat([j.p_a, j.p_b])
         return GaussianState(x, torch.eye(x.numel(), dtype=x.dtype, device=x.device) * (o.joint_still_noise * hw) ** 2)
 
+    def _blind_for_joints(self, part: Part, *, occluded: bool = False) -> bool:
+        """Whether ``part``'s pose in this frame says nothing of its joints: it coasts (its
+        pose is a prediction), or, in a frame not known to be ``occluded``, its latest error
+        of fit is beyond ``TrackerOptions.joint_lost_fit`` half-widths (it has not found its
+        link; behind an occluder the error counts the occluder's cut)."""
+        if part.coasting:
+            return True
+        lim = self.options.joint_lost_fit
+        if lim is None or occluded or not part.rms_history:
+            return False
+        return part.rms_history[-1] > lim * float(part.params.half_width()[0])
+
     def _update_joints(self, t: int, *, occluded: bool = False) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
         ``occluded``: the caller knows this frame's contour is cut by an occluder: its
@@ -1560,7 +1583,8 @@ class ArticulatedTracker:
             Ra, ca = _frame_of(pa.params, j.side_a)
             Rb, cb = _frame_of(pb.params, j.side_b)
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
-            j.seen.append(not (pa.coasting or pb.coasting or occluded))
+            blind = self._blind_for_joints(pa, occluded=occluded) or self._blind_for_joints(pb, occluded=occluded)
+            j.seen.append(not (blind or occluded))
             j.ages.append(min(pa.age, pb.age))
             hw = float(torch.minimum(pa.params.half_width(),
                                      pb.params.half_width())[0])
@@ -1584,8 +1608,8 @@ class ArticulatedTracker:
                     continue
                 if not j.established:
                     continue
-            if pa.coasting or pb.coasting:
-                continue  # a coasting part's pose is a prediction, not a measurement
+            if blind:
+                continue  # a coasting or lost part's pose does not measure the joint
             if j.state is None:
                 sigma2 = (o.joint_noise * hw) ** 2
                 j.state = GaussianState(torch.cat([j.p_a, j.p_b]),
