@@ -56,6 +56,11 @@ from .joints import JointEstimate, crossing_update, link_point_noise, solve_join
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
 
+def _finite_number(v: object) -> bool:
+    """Whether ``v`` is a finite int or float (not a bool): the options' numeric checks."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
 class TrackerOptions:
     """Options of :class:`ArticulatedTracker` (relative to part size where it matters).
@@ -316,22 +321,21 @@ class TrackerOptions:
             raise ValueError(f"section_guard: expected None or a number > 1, got {g!r}")
         for name in ("bending_stiffness", "child_bending_stiffness", "fit_rtol"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+            if not (_finite_number(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
         for name in ("joint_zone_margin", "joint_still_motion"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                      and math.isfinite(v) and v >= 0):
+            if v is not None and not (_finite_number(v) and v >= 0):
                 raise ValueError(f"{name}: expected None or a finite number >= 0, got {v!r}")
         v = self.joint_lost_fit
-        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+        if v is not None and not (_finite_number(v) and v > 0):
             raise ValueError(f"joint_lost_fit: expected None or a finite number > 0, got {v!r}")
         v = self.joint_still_frames
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
             raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
         for name in ("joint_still_rotation", "joint_still_noise"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            if not (_finite_number(v) and v > 0):
                 raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
 
 
