@@ -81,6 +81,20 @@ def test_a_misfit_far_beyond_the_baseline_stands_for_the_bend():
     assert not evaluate_split(**{**z, "turning": 0.1}).split
 
 
+def test_the_misfit_may_have_a_baseline_of_its_own():
+    """``misfit_baseline``: the misfit is measured from it, criterion 1 from ``baseline``
+    (the tracker's inherited baseline). rms 3.0 on a part 10 px in half-width: against
+    a baseline of 0.22 both hold; with the misfit measured from 1.0 (bound 3.5 px) the
+    misfit does not stand for the bend, while criterion 1 still holds."""
+    z = dict(rms=3.0, baseline=0.22, theta_history=[-0.15] * 4, half_width=10.0, turning=0.25, kink_y=20.0)
+    assert evaluate_split(**z, misfit_baseline=None) == evaluate_split(**z)
+    r = evaluate_split(**z, misfit_baseline=1.0)
+    assert r.error and not r.bending and not r.split and r.baseline == pytest.approx(0.22)
+    assert evaluate_split(**z, misfit_baseline=1.0 - 0.26).bending  # bound 2 * 0.74 + 1.5 = 2.98 px
+    # criterion 1 reads only baseline
+    assert not evaluate_split(**{**z, "baseline": 3.0}, misfit_baseline=0.22).error
+
+
 def test_is_misfit_is_the_bound_criterion_2_uses():
     """``rms > misfit_ratio * baseline + misfit_error * half_width`` (2 * 0.22 + 0.15 * 10 =
     1.94 px), never with misfit_error None."""

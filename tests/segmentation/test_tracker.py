@@ -85,6 +85,49 @@ def test_part_baseline_is_the_settled_error():
     assert p.baseline(3) == pytest.approx(1.1)
 
 
+def test_part_baseline_takes_the_lower_of_its_own_and_its_parents():
+    from torch_artseg.segmentation.tracker import Part
+    p = Part(2, 1, 10, None, inherited_baseline=0.5)
+    assert p.baseline(3) == 0.0  # nothing fitted yet
+    # born over a bent joint: it settles to 2 px, its parent's one-body fit had 0.5
+    p.rms_history = [3.0, 2.1, 1.9, 2.0, 2.2, 2.0]
+    assert p.baseline(3) == pytest.approx(0.5)
+    # a child that fits better than its parent did keeps its own
+    p.rms_history = [0.4, 0.3, 0.35, 0.3, 0.9]
+    assert p.baseline(3) == pytest.approx(0.3)
+    p.inherited_baseline = None
+    p.rms_history = [3.0, 2.1, 1.9, 2.0, 2.2, 2.0]
+    assert p.baseline(3) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("inherit", [True, False])
+def test_children_of_a_split_inherit_the_parents_baseline(inherit):
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Part
+    d = torch.float64
+    ys = torch.linspace(-60.0, 60.0, 121, dtype=d)
+    xs = torch.linspace(-8.0, 8.0, 17, dtype=d)
+    pts = torch.cat([torch.stack([torch.full_like(ys, 8.0), ys], -1), torch.stack([torch.full_like(ys, -8.0), ys], -1),
+                     torch.stack([xs, torch.full_like(xs, 60.0)], -1), torch.stack([xs, torch.full_like(xs, -60.0)], -1)])
+    one = torch.ones(1, dtype=d)
+    bar = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
+                     Shape(one, 8.0 * one, 60.0 * one, None, 0.5 * one),
+                     GlobalDeformation(0 * one, 0 * one, -21.0 * one, 21.0 * one), None)
+    tr = ArticulatedTracker(options=TrackerOptions(inherit_baseline=inherit))
+    parent = Part(1, None, 1, bar)
+    parent.rms_history = [0.6, 0.5, 0.55, 0.5, 0.7, 1.6]
+    tr.parts, tr._next_part = [parent], 2
+    tr._split(0, 0.0, 7, pts)
+    assert [p.parent for p in tr.parts] == [1, 1]
+    for child in tr.parts:
+        if inherit:
+            assert child.inherited_baseline == pytest.approx(parent.baseline(3))
+        else:
+            assert child.inherited_baseline is None
+        child.rms_history = [2.0, 2.1, 1.9, 2.0, 2.3]
+        assert child.baseline(3) == pytest.approx(0.5 if inherit else 2.0)
+
+
 def test_measure_free_end_moves_a_new_part_end_to_its_data():
     from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
     d = torch.float64
@@ -990,9 +1033,10 @@ def test_bend_check_iterations_is_checked():
 
 
 def test_bend_check_skips_a_part_whose_baseline_is_a_misfit(monkeypatch):
-    """The check before a split fits nothing for a part whose baseline error is beyond
-    ``thresholds.misfit_error`` half-widths (it never fitted one body), nor with the
-    option off; otherwise it fits the part again and answers from that fit."""
+    """The check before a split fits nothing for a part whose own baseline error is beyond
+    ``thresholds.misfit_error`` half-widths (it never fitted one body; a lower baseline
+    inherited from its parent does not count), nor with the option off; otherwise it fits
+    the part again and answers from that fit."""
     from torch_artseg.segmentation import tracker as T
     from torch_artseg.segmentation.criteria import CriteriaReport
 
@@ -1008,9 +1052,16 @@ def test_bend_check_skips_a_part_whose_baseline_is_a_misfit(monkeypatch):
     monkeypatch.setattr(T, "fit_model", lambda *a, **k: fits.append(1) or orig(*a, **k))
 
     def report(baseline, turning=0.1):
+        part.rms_history = [baseline] * 6  # the part's own baseline
         return CriteriaReport(True, True, True, True, 2.0 * baseline, baseline, 0.5, 0.01, turning, 0.0)
 
     assert not tr._bending_explains(part, pts, w, report(0.2 * hw), hw, None) and not fits
+    # its own baseline decides, not one inherited from a parent that fitted one body
+    rep = report(0.2 * hw)
+    part.inherited_baseline = 0.05 * hw
+    assert part.baseline(3) == pytest.approx(0.05 * hw)
+    assert not tr._bending_explains(part, pts, w, rep._replace(baseline=0.05 * hw), hw, None) and not fits
+    part.inherited_baseline = None
     # a straight rod's own frame and a good fit's baseline: the fit runs and explains it
     # (a turning under the kink floor), unless the turning is a kink for its bend
     assert tr._bending_explains(part, pts, w, report(0.1 * hw), hw, None) and len(fits) == 1

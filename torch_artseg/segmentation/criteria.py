@@ -201,7 +201,7 @@ def is_misfit(rms: float, baseline: float, half_width: float, thresholds: SplitT
 
 def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float], half_width: float,
                    turning: float, kink_y: float, thresholds: SplitThresholds = SplitThresholds(),
-                   misfit_bend: bool = True) -> CriteriaReport:
+                   misfit_bend: bool = True, misfit_baseline: float | None = None) -> CriteriaReport:
     """Combine the three criteria for one part (see the module docstring).
 
     Args:
@@ -212,6 +212,10 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
         misfit_bend: whether a misfit far beyond the baseline (``thresholds.misfit_error``)
             may stand for criterion 2 (default True; the tracker passes False in frames known
             to be occluded, whose contour the occluder cuts).
+        misfit_baseline: the baseline that misfit is measured from (default None:
+            ``baseline``). The tracker passes a part's own here and, to criterion 1, the
+            lower of its own and its parent's (``TrackerOptions.inherit_baseline``): the
+            misfit marks a fit that broke down from where the part had settled.
 
     Returns:
         :class:`CriteriaReport`.
@@ -223,7 +227,7 @@ def evaluate_split(*, rms: float, baseline: float, theta_history: Sequence[float
     rate = (abs(hist[-1] - hist[0]) / (len(hist) - 1)) if len(hist) >= 2 else 0.0
     bend = abs(theta) >= th.bend_angle and rate >= th.bend_rate
     if not bend and misfit_bend:
-        bend = is_misfit(rms, baseline, half_width, th)
+        bend = is_misfit(rms, baseline if misfit_baseline is None else misfit_baseline, half_width, th)
     kink = turning >= kink_threshold(theta, th)
     return CriteriaReport(bool(err), bool(bend), bool(kink), bool(err and bend and kink), float(rms),
                           float(baseline), theta, float(rate), float(turning), float(kink_y))

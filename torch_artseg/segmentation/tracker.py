@@ -97,7 +97,21 @@ class TrackerOptions:
     parent over links of unequal width may place far beyond the data, so that the thin
     child reaches into its neighbour and splits again);
     baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
-    baseline error (:meth:`Part.baseline`). max_parts:
+    baseline error (:meth:`Part.baseline`).
+    inherit_baseline: a part born of a split judges its error of fit (criterion 1)
+    against the lower of its own baseline and its parent's at the split (default True;
+    False: its own only). A part born over two links whose joint bends from its first frame never fits one
+    body: its own baseline, the error it settles to, is already that misfit, so criterion
+    1 could not hold (soft_shadow_jpeg_3_s40 of the second renderer under the ``mid``
+    occluder: a child over the middle and tip links settled to 0.27 half-widths against
+    its parent's 0.17 and its sibling's 0.09, and never split while its data turned by
+    50 degrees for 12 frames). The parent's error is in pixels: what the contour's noise
+    and the renderer leave, the same for a child's data. The misfit
+    (:func:`~torch_artseg.segmentation.criteria.is_misfit`, which may stand for criterion
+    2 and opens the whole part to the kink search) and the check that bending explains
+    the data keep the part's own: they mark a fit that broke down from where the part had
+    settled, and with the parent's they fired on young parts over a joint's corner
+    (fast_3_s3_own: a part of 3 half-widths split into a stub 42 px wide). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
     Euler steps per round (at most: a fit whose every part has converged stops earlier).
     fit_rtol: the fit's convergence tolerance (the optimizer's ``rtol``, relative to the
@@ -259,6 +273,7 @@ class TrackerOptions:
     joint_clearance: float | None = None
     measure_free_ends: bool = True
     baseline_frames: int = 3
+    inherit_baseline: bool = True
     max_parts: int = 6
     rounds: int = 1
     iterations: int = 5
@@ -359,6 +374,8 @@ class Part:
     coasting: bool = False
     coast_frames: int = 0
     section_held: bool = False  # its cross-section no longer adapts (see TrackerOptions.section_guard)
+    # its parent's baseline at the split (TrackerOptions.inherit_baseline); None: its own only
+    inherited_baseline: float | None = None
 
     @property
     def age(self) -> int:
@@ -369,18 +386,20 @@ class Part:
         coast (None before 3 such frames)."""
         return float(torch.tensor(self.support[-10:]).median()) if len(self.support) >= 3 else None
 
-    def baseline(self, n: int) -> float:
+    def baseline(self, n: int, *, own: bool = False) -> float:
         """The part's baseline error of fit: the lowest median rms over ``n`` consecutive
         earlier frames (the current frame excluded). A straight part's first frames give
         it; a new part, whose first frames after a split fit worse while it settles,
-        gets the error it reaches once settled."""
+        gets the error it reaches once settled, or ``inherited_baseline`` (its parent's)
+        where that is lower (``own=True``: its own only). 0 before its first frame."""
         h = self.rms_history[:-1] if len(self.rms_history) > n else self.rms_history
         if not h:
             return 0.0
         if len(h) <= n:
-            return float(torch.tensor(h).median())
-        w = torch.tensor(h).unfold(0, n, 1)
-        return float(w.median(-1).values.min())
+            mine = float(torch.tensor(h).median())
+        else:
+            mine = float(torch.tensor(h).unfold(0, n, 1).median(-1).values.min())
+        return mine if own or self.inherited_baseline is None else min(mine, self.inherited_baseline)
 
 
 @dataclass
@@ -1114,7 +1133,7 @@ class ArticulatedTracker:
                 wi = wi.masked_fill(gap(o.thresholds.kink_window * hw), 0.0)
             wi = wi.masked_fill(self._joint_corners(part, points), 0.0)
             rms = part.rms_history[-1]
-            baseline = part.baseline(o.baseline_frames)
+            baseline = part.baseline(o.baseline_frames)  # criterion 1's: its parent's where lower
             b1, b2 = self._kink_zone(part, occluded=occluded)
             prof = kink_profile(points, my, b1=b1, b2=b2,
                                 half_length=hl, half_width=hw, thresholds=o.thresholds, weights=wi, side=side)
@@ -1126,7 +1145,8 @@ class ArticulatedTracker:
                 rms = _with_kink_rms(rms, corr.sq_dist[i], near)
             rep = evaluate_split(rms=rms, baseline=baseline,
                                  theta_history=part.theta_history, half_width=hw, turning=turning, kink_y=ky,
-                                 thresholds=o.thresholds, misfit_bend=not occluded)
+                                 thresholds=o.thresholds, misfit_bend=not occluded,
+                                 misfit_baseline=part.baseline(o.baseline_frames, own=True))
             part.report = rep
             persistent = self._kink_persists(part, prof, my, rep, hw)
             if part.age <= max(o.min_age, o.baseline_frames) or hl < 3.0 * hw:
@@ -1146,7 +1166,7 @@ class ArticulatedTracker:
         """The stretch ``(b1, b2)`` of part ``part``'s major axis where criterion 3 looks for
         a kink: its bending zone, or the whole part (``-hl, hl``) while its latest error of
         fit is a misfit (:func:`~torch_artseg.segmentation.criteria.is_misfit` against its
-        baseline) yet under its half-width, in a frame not known to be occluded.
+        own baseline) yet under its half-width, in a frame not known to be occluded.
 
         A part over bends of opposite signs (a Z) fits them with one that cancels, its
         bending zone anywhere. A part whose data lie beyond its half-width on average has
@@ -1158,7 +1178,7 @@ class ArticulatedTracker:
             return b1, b2
         hw, hl = float(p.half_width()[0]), float(p.half_length()[0])
         rms = part.rms_history[-1]
-        if is_misfit(rms, part.baseline(o.baseline_frames), hw, o.thresholds) and rms < hw:
+        if is_misfit(rms, part.baseline(o.baseline_frames, own=True), hw, o.thresholds) and rms < hw:
             return -hl, hl
         return b1, b2
 
@@ -1168,15 +1188,16 @@ class ArticulatedTracker:
         of a smoothly bending body: fitted again from its parameters without the bending
         stiffness (``TrackerOptions.bend_check_iterations`` steps), the error of fit meets
         criterion 1's bound and the bend puts ``report.turning`` under criterion 3's
-        threshold. False for a part whose baseline error is beyond
-        ``thresholds.misfit_error`` half-widths: criterion 1 cannot tell there.
+        threshold. False for a part whose own baseline error (not its parent's,
+        ``TrackerOptions.inherit_baseline``) is beyond ``thresholds.misfit_error``
+        half-widths: it has never fitted one body, and criterion 1 cannot tell there.
         ``near``: optional ``(N,)`` bool, the data around the kink, whose rms counts as
         well (as in the monitor)."""
         o = self.options
         th = o.thresholds
         if o.bend_check_iterations is None:
             return False
-        if th.misfit_error is not None and report.baseline > th.misfit_error * half_width:
+        if th.misfit_error is not None and part.baseline(o.baseline_frames, own=True) > th.misfit_error * half_width:
             return False  # its baseline is a misfit already: it never fitted one body
         if self._border is not None:
             weights = weights.masked_fill(self._border, 0.0)
@@ -1323,8 +1344,9 @@ class ArticulatedTracker:
                         children[1] if 1 in ends else self._measure_free_end(children[1], points, 1, knot)]
         ida, idb = self._next_part, self._next_part + 1
         self._next_part += 2
-        pa = Part(ida, part.id, t, children[0])
-        pb = Part(idb, part.id, t, children[1])
+        inherited = part.baseline(o.baseline_frames) if o.inherit_baseline and part.rms_history else None
+        pa = Part(ida, part.id, t, children[0], inherited_baseline=inherited)
+        pb = Part(idb, part.id, t, children[1], inherited_baseline=inherited)
         held = {(j.id, side): self._joint_point(j, part.id) for j in self.joints for side in ("a", "b")
                 if getattr(j, side) == part.id}
         self.parts[i:i + 1] = [pa, pb]
