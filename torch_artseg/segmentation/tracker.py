@@ -102,8 +102,8 @@ class TrackerOptions:
     against the lower of its own baseline and its parent's at the split (default True;
     False: its own only; the 3D tracker does the same). A part born over two links whose
     joint bends from its first frame never fits one body: its own baseline, the error it
-    settles to, is already that misfit, so criterion 1 could not hold (soft_shadow_jpeg_3_s40 of the second renderer under the ``mid``
-    occluder: a child over the middle and tip links settled to 0.27 half-widths against
+    settles to, is already that misfit, so criterion 1 could not hold
+    (soft_shadow_jpeg_3_s40 of the second renderer under the ``mid`` occluder: a child over the middle and tip links settled to 0.27 half-widths against
     its parent's 0.17 and its sibling's 0.09, and never split while its data turned by
     50 degrees for 12 frames). The parent's error is in pixels: what the contour's noise
     and the renderer leave, the same for a child's data. The misfit
