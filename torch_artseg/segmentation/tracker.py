@@ -98,18 +98,18 @@ class TrackerOptions:
     child reaches into its neighbour and splits again);
     baseline_frames: window of frames whose median rms, at its lowest so far, is the part's
     baseline error (:meth:`Part.baseline`).
-    inherit_baseline: a part born of a split judges its error of fit (criterion 1)
-    against the lower of its own baseline and its parent's at the split (default True;
-    False: its own only; the 3D tracker does the same). A part born over two links whose
-    joint bends from its first frame never fits one body: its own baseline, the error it
-    settles to, is already that misfit, so criterion 1 could not hold
-    (soft_shadow_jpeg_3_s40 of the second renderer under the ``mid`` occluder: a child over the middle and tip links settled to 0.27 half-widths against
-    its parent's 0.17 and its sibling's 0.09, and never split while its data turned by
-    50 degrees for 12 frames). The parent's error is in pixels: what the contour's noise
-    and the renderer leave, the same for a child's data. The misfit
-    (:func:`~torch_artseg.segmentation.criteria.is_misfit`, which may stand for criterion
-    2 and opens the whole part to the kink search) and the check that bending explains
-    the data keep the part's own: they mark a fit that broke down from where the part had
+    inherit_baseline: a part born of a split judges its error of fit (criterion 1) against
+    the lower of its own baseline and its parent's at the split (default True; False: its
+    own only; the 3D tracker does the same). A part born over two links whose joint bends
+    from its first frame never fits one body: its own baseline, the error it settles to, is
+    already that misfit, so criterion 1 could not hold (soft_shadow_jpeg_3_s40 of the second
+    renderer under the ``mid`` occluder: a child over the base and middle links settled to
+    0.27 half-widths against its parent's 0.17 and its sibling's 0.09, and never split while
+    its data turned by 50 degrees for 12 frames). The parent's error is in pixels: what the
+    contour's noise and the renderer leave, the same for a child's data. The misfit
+    (:func:`~torch_artseg.segmentation.criteria.is_misfit`, which may stand for criterion 2
+    and opens the whole part to the kink search) and the check that bending explains the
+    data keep the part's own: they mark a fit that broke down from where the part had
     settled, and with the parent's they fired on young parts over a joint's corner
     (fast_3_s3_own: a part of 3 half-widths split into a stub 42 px wide). max_parts:
     upper bound on live parts. rounds / iterations: fuzzy-weight rounds per frame and
