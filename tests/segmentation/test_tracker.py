@@ -100,15 +100,21 @@ def test_part_baseline_takes_the_lower_of_its_own_and_its_parents():
     assert p.baseline(3) == pytest.approx(2.0)
 
 
+def _bar_contour(dtype):
+    """``(276, 2)`` outline of a straight bar along y in [-60, 60], half-width 8, centred
+    at the origin (its two sides, then its two ends)."""
+    ys = torch.linspace(-60.0, 60.0, 121, dtype=dtype)
+    xs = torch.linspace(-8.0, 8.0, 17, dtype=dtype)
+    return torch.cat([torch.stack([torch.full_like(ys, 8.0), ys], -1), torch.stack([torch.full_like(ys, -8.0), ys], -1),
+                      torch.stack([xs, torch.full_like(xs, 60.0)], -1), torch.stack([xs, torch.full_like(xs, -60.0)], -1)])
+
+
 @pytest.mark.parametrize("inherit", [True, False])
 def test_children_of_a_split_inherit_the_parents_baseline(inherit):
     from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
     from torch_artseg.segmentation.tracker import Part
     d = torch.float64
-    ys = torch.linspace(-60.0, 60.0, 121, dtype=d)
-    xs = torch.linspace(-8.0, 8.0, 17, dtype=d)
-    pts = torch.cat([torch.stack([torch.full_like(ys, 8.0), ys], -1), torch.stack([torch.full_like(ys, -8.0), ys], -1),
-                     torch.stack([xs, torch.full_like(xs, 60.0)], -1), torch.stack([xs, torch.full_like(xs, -60.0)], -1)])
+    pts = _bar_contour(d)
     one = torch.ones(1, dtype=d)
     bar = PartParams(Pose(torch.zeros(1, 2, dtype=d), torch.zeros(1, dtype=d)),
                      Shape(one, 8.0 * one, 60.0 * one, None, 0.5 * one),
@@ -131,11 +137,7 @@ def test_children_of_a_split_inherit_the_parents_baseline(inherit):
 def test_measure_free_end_moves_a_new_part_end_to_its_data():
     from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
     d = torch.float64
-    # contour of a straight bar along y in [-60, 60], half-width 8, centred at the origin
-    ys = torch.linspace(-60.0, 60.0, 121, dtype=d)
-    xs = torch.linspace(-8.0, 8.0, 17, dtype=d)
-    pts = torch.cat([torch.stack([torch.full_like(ys, 8.0), ys], -1), torch.stack([torch.full_like(ys, -8.0), ys], -1),
-                     torch.stack([xs, torch.full_like(xs, 60.0)], -1), torch.stack([xs, torch.full_like(xs, -60.0)], -1)])
+    pts = _bar_contour(d)  # a straight bar along y in [-60, 60], half-width 8
     one = torch.ones(1, dtype=d)
     # a new part covering y in [-20, 60] whose kink end is at y = 60: its free end must reach -60
     child = PartParams(Pose(torch.tensor([[0.0, 20.0]], dtype=d), torch.zeros(1, dtype=d)),
