@@ -464,6 +464,39 @@ def test_a_lost_part_is_reacquired(reacquire, occluded, arm_contours):
     assert ok == reacquire, match
 
 
+@pytest.mark.parametrize("support", [None, 0.9])
+def test_an_occluded_frame_sees_the_joints_of_parts_clear_of_the_occluder(support, arm_contours):
+    """``joint_clear_support``: in a frame known to be occluded, a joint whose two parts
+    keep their data and lie away from the contour's gaps counts as seen; a part next to
+    a gap (where the occluder's edges were cut out) is not clear; None: no joint of an
+    occluded frame is seen."""
+    _, pts = arm_contours
+    tr = ArticulatedTracker(options=TrackerOptions(joint_clear_support=support))
+    for t in range(40):
+        st = tr.step(pts[t])
+    assert len(tr.parts) == 2 and len(tr.joints) == 1
+    a, b = tr.parts
+    j = tr.joints[0]
+    tr.step(pts[40], occluded=True)  # an occluder elsewhere in the picture: no gap
+    assert j.seen[-1] == (support is not None)
+    assert tr._clear == ({a.id, b.id} if support is not None else set())
+    # cut 12 points out of the middle of part a's data: a gap there
+    st = tr.step(pts[41])
+    w = st.weights
+    mine = torch.nonzero((w[0] >= 0.5) & (w[1] < 0.1)).flatten()
+    cut = mine[len(mine) // 2 - 6: len(mine) // 2 + 6]
+    keep = torch.ones(pts[41].shape[0], dtype=torch.bool)
+    keep[cut] = False
+    clear = tr._clear_of_occluder(pts[41][keep].to(torch.float64), w[:, keep])
+    assert clear == ({b.id} if support is not None else set())
+    tr.step(pts[42][: pts[42].shape[0] // 2], occluded=True)  # half the contour hidden
+    assert not j.seen[-1]
+    with pytest.raises(ValueError, match="joint_clear_support"):
+        TrackerOptions(joint_clear_support=1.5)
+    with pytest.raises(ValueError, match="joint_clear_support"):
+        TrackerOptions(joint_clear_support=float("nan"))
+
+
 @pytest.mark.parametrize("frames", [1, 2, 3])
 def test_a_kink_must_persist_for_kink_frames(frames):
     """A kink counts once it was seen in ``kink_frames`` consecutive monitored frames at the

@@ -252,6 +252,15 @@ class TrackerOptions:
     kink like an established one (default True; False: no constraint before the joint is
     established, and a part whose far end is hidden slides along its axis onto its
     neighbour). Both act only in frames known to be occluded or on coasting parts.
+    joint_clear_support: in a frame known to be occluded, a joint whose two parts are both
+    clear of the occluder counts as seen (its parts' poses enter its solution and may
+    establish it, as in a clear frame): a part is clear when it does not coast, keeps at
+    least this fraction of its usual data weight (:meth:`Part.usual_support`) and none
+    of its data (weight >= 0.5) lie within two half-widths (of the thinnest part) of a
+    gap in the contour, where the occluder's edges were cut out, or of the image border
+    (default None: every joint of an occluded frame is unseen, the rule before session
+    34). An occluder that passes over one end of a chain then leaves the joints at the
+    other end to be found while it is there.
     reacquire_fraction / reacquire_frames: when at
     least this fraction of the contour (default 0.1) lies farther than a half-width from
     every part's outline for this many frames in a row (default 2), the part with the
@@ -301,6 +310,7 @@ class TrackerOptions:
     joint_still_motion: float | None = math.radians(6.0)
     pin_coasting: bool = True
     hold_unestablished: bool = True
+    joint_clear_support: float | None = None
     swing_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
@@ -345,6 +355,9 @@ class TrackerOptions:
         v = self.joint_lost_fit
         if v is not None and not (_finite_number(v) and v > 0):
             raise ValueError(f"joint_lost_fit: expected None or a finite number > 0, got {v!r}")
+        v = self.joint_clear_support
+        if v is not None and not (_finite_number(v) and 0 < v <= 1):
+            raise ValueError(f"joint_clear_support: expected None or a number in (0, 1], got {v!r}")
         v = self.joint_still_frames
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
             raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
@@ -606,6 +619,7 @@ class ArticulatedTracker:
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
         self._border: Tensor | None = None  # this step's data on the image border (see step)
+        self._clear: set[int] = set()  # ids of the parts clear of this frame's occluder
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
@@ -935,10 +949,32 @@ class ArticulatedTracker:
             ids = [p.id for p in self.parts]
             model, weights, rms = self._fit(points, init, ids, occluded=bool(occluded))
             self._store(model, rms, record=False)
+        self._clear = self._clear_of_occluder(points, weights) if occluded else set()
         self._update_joints(t, occluded=bool(occluded))
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
+
+    def _clear_of_occluder(self, points: Tensor, weights: Tensor) -> set[int]:
+        """The ids of the parts clear of this occluded frame's occluder
+        (``TrackerOptions.joint_clear_support``; none with it None). ``points (N, 2)``,
+        ``weights (K, N)``: the frame's contour and the parts' final force weights."""
+        lim = self.options.joint_clear_support
+        if lim is None or not self.parts:
+            return set()
+        gap = self._near_gap(points, self._border)
+        near = None
+        if gap is not None:
+            near = gap(2.0 * min(float(p.params.half_width()[0]) for p in self.parts))
+        clear = set()
+        for i, p in enumerate(self.parts):
+            usual = p.usual_support()
+            if p.coasting or usual is None or float(weights[i].sum()) < lim * usual:
+                continue
+            if near is not None and bool(((weights[i] >= 0.5) & near).any()):
+                continue
+            clear.add(p.id)
+        return clear
 
     def _outline_match(self, points: Tensor, model: PartModel):
         """Each part's outline samples (even in arc length) and the nearest point on each
@@ -1600,7 +1636,9 @@ class ArticulatedTracker:
     def _update_joints(self, t: int, *, occluded: bool = False) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
         ``occluded``: the caller knows this frame's contour is cut by an occluder: its
-        frames are left out of the joint's solution and no joint is established on it.
+        frames are left out of the joint's solution and no joint is established on it,
+        but for the joints whose parts are both clear of the occluder
+        (``TrackerOptions.joint_clear_support``).
         A joint whose part split (``Joint.reestimate``) is solved again from the frames
         since then, once they hold enough rotation; the filter goes on from there."""
         o = self.options
@@ -1610,7 +1648,9 @@ class ArticulatedTracker:
             Rb, cb = _frame_of(pb.params, j.side_b)
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
             blind = self._blind_for_joints(pa, occluded=occluded) or self._blind_for_joints(pb, occluded=occluded)
-            j.seen.append(not (blind or occluded))
+            # an occluded frame sees a joint whose two parts are clear of the occluder
+            hidden = occluded and not (j.a in self._clear and j.b in self._clear)
+            j.seen.append(not (blind or hidden))
             j.ages.append(min(pa.age, pb.age))
             hw = float(torch.minimum(pa.params.half_width(),
                                      pb.params.half_width())[0])
@@ -1621,7 +1661,7 @@ class ArticulatedTracker:
                     # where they determine the joint
                     sig2 = (o.joint_resplit_noise * hw) ** 2
                     prior = GaussianState(j.before_split, torch.eye(4, dtype=ca.dtype, device=ca.device) * sig2)
-                sol = None if occluded else self._solve_history(j, prior)
+                sol = None if hidden else self._solve_history(j, prior)
                 if sol is not None:
                     j.p_a, j.p_b = sol.p0, sol.p1
                     P = sol.covariance
