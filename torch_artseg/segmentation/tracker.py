@@ -258,9 +258,12 @@ class TrackerOptions:
     least this fraction of its usual data weight (:meth:`Part.usual_support`) and none
     of its data (weight >= 0.5) lie within two half-widths (of the thinnest part) of a
     gap in the contour, where the occluder's edges were cut out, or of the image border
-    (default None: every joint of an occluded frame is unseen, the rule before session
-    34). An occluder that passes over one end of a chain then leaves the joints at the
-    other end to be found while it is there.
+    (default 0.9; None: every joint of an occluded frame is unseen, the rule before
+    session 34). An occluder that passes over one end of a chain then leaves the joints
+    at the other end to be found while it is there: chain3_s11 of ``occlusion.py
+    --late``, whose second joint turned while the occluder was over its base, had it
+    found (0.33 px) only with this; the clear runs measured never fired it (the frames
+    a detector flags as occluded in a clear run keep their data).
     reacquire_fraction / reacquire_frames: when at
     least this fraction of the contour (default 0.1) lies farther than a half-width from
     every part's outline for this many frames in a row (default 2), the part with the
@@ -310,7 +313,7 @@ class TrackerOptions:
     joint_still_motion: float | None = math.radians(6.0)
     pin_coasting: bool = True
     hold_unestablished: bool = True
-    joint_clear_support: float | None = None
+    joint_clear_support: float | None = 0.9
     swing_coasting: bool = True
     robust_scale: float = 1.0
     shape_frames: int = 0
