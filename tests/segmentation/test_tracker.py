@@ -477,9 +477,10 @@ def test_an_occluded_frame_sees_the_joints_of_parts_clear_of_the_occluder(suppor
     assert len(tr.parts) == 2 and len(tr.joints) == 1
     a, b = tr.parts
     j = tr.joints[0]
-    tr.step(pts[40], occluded=True)  # an occluder elsewhere in the picture: no gap
+    st = tr.step(pts[40], occluded=True)  # an occluder elsewhere in the picture: no gap
     assert j.seen[-1] == (support is not None)
-    assert tr._clear == ({a.id, b.id} if support is not None else set())
+    clear = tr._clear_of_occluder(pts[40].to(torch.float64), st.weights)
+    assert clear == ({a.id, b.id} if support is not None else set())
     # cut 12 points out of the middle of part a's data: a gap there
     st = tr.step(pts[41])
     w = st.weights

@@ -622,7 +622,6 @@ class ArticulatedTracker:
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
         self._border: Tensor | None = None  # this step's data on the image border (see step)
-        self._clear: set[int] = set()  # ids of the parts clear of this frame's occluder
         self.frame = -1
 
     # ------------------------------------------------------------------ fitting
@@ -952,8 +951,8 @@ class ArticulatedTracker:
             ids = [p.id for p in self.parts]
             model, weights, rms = self._fit(points, init, ids, occluded=bool(occluded))
             self._store(model, rms, record=False)
-        self._clear = self._clear_of_occluder(points, weights) if occluded else set()
-        self._update_joints(t, occluded=bool(occluded))
+        clear = self._clear_of_occluder(points, weights) if occluded else set()
+        self._update_joints(t, occluded=bool(occluded), clear=clear)
         params = cat_params([p.params for p in self.parts])
         joints = [(j, self.joint_position(j)) for j in self.joints if j.established]
         return FrameState(t, list(self.parts), params, joints, weights, rms, split)
@@ -1636,12 +1635,12 @@ class ArticulatedTracker:
             return False
         return part.rms_history[-1] > lim * float(part.params.half_width()[0])
 
-    def _update_joints(self, t: int, *, occluded: bool = False) -> None:
+    def _update_joints(self, t: int, *, occluded: bool = False, clear: set[int] | frozenset = frozenset()) -> None:
         """Record the joints' part frames, establish joints, refine established ones.
         ``occluded``: the caller knows this frame's contour is cut by an occluder: its
         frames are left out of the joint's solution and no joint is established on it,
-        but for the joints whose parts are both clear of the occluder
-        (``TrackerOptions.joint_clear_support``).
+        but for the joints whose parts are both in ``clear``, the ids of the parts clear
+        of the occluder (:meth:`_clear_of_occluder`).
         A joint whose part split (``Joint.reestimate``) is solved again from the frames
         since then, once they hold enough rotation; the filter goes on from there."""
         o = self.options
@@ -1652,7 +1651,7 @@ class ArticulatedTracker:
             j.frames.append((Ra[0], ca[0], Rb[0], cb[0]))
             blind = self._blind_for_joints(pa, occluded=occluded) or self._blind_for_joints(pb, occluded=occluded)
             # an occluded frame sees a joint whose two parts are clear of the occluder
-            hidden = occluded and not (j.a in self._clear and j.b in self._clear)
+            hidden = occluded and not (j.a in clear and j.b in clear)
             j.seen.append(not (blind or hidden))
             j.ages.append(min(pa.age, pb.age))
             hw = float(torch.minimum(pa.params.half_width(),
