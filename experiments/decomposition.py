@@ -12,6 +12,8 @@ against the ground truth:
 - label_acc_last_quarter: fraction of true object pixels whose label is the
   right part over the last quarter of the frames (found parts matched to true
   links by largest overlap, one to one);
+- label_spill_last_quarter: background pixels labelled as a part over the last
+  quarter, as a fraction of the true object pixels (what the accuracy cannot see);
 - split_delay: for each true joint, frame of the split that created it minus
   the frame its angle reached 15 degrees (the target is <= 8);
 - fps: frames per second of the whole run (I/O included).
@@ -72,6 +74,12 @@ def label_accuracy(true: np.ndarray, found: np.ndarray) -> float:
         mapped[found == f] = t
     obj = true != 0
     return float((mapped[obj] == true[obj]).mean()) if obj.any() else float("nan")
+
+
+def label_spill(true: np.ndarray, found: np.ndarray) -> float:
+    """Background pixels labelled as a part, as a fraction of the true object pixels."""
+    obj = int((true != 0).sum())
+    return float(((true == 0) & (found != 0)).sum()) / obj if obj else float("nan")
 
 
 def joint_errors(seq, out: Path) -> list[float]:
@@ -205,6 +213,7 @@ def result_row(name: str, seq, out: Path, res, truth: np.ndarray | None = None) 
                 joints_found=len(summary["joints"]),
                 joint_err_median_px=";".join(f"{e:.2f}" for e in joint_errors(seq, out)),
                 label_acc_last_quarter=round(label_accuracy(truth[q], labels[q]), 4),
+                label_spill_last_quarter=round(label_spill(truth[q], labels[q]), 4),
                 split_delay=";".join(str(d) for d in split_delays(seq, summary)),
                 fps=round(res.frames_per_second, 2))
 

@@ -255,10 +255,10 @@ def test_moving_camera_turns_the_background_memory_off(seq, tmp_path, capsys, mo
     assert seen[1].background_memory == 0
 
 
-def test_dark_rim_turns_the_rim_profile_test_on(seq, tmp_path, capsys, monkeypatch):
+def test_dark_rim_fits_the_rim_found_by_its_profile(seq, tmp_path, capsys, monkeypatch):
     seen = _fit_with_and_without("--dark-rim", "segmenter", seq, tmp_path, capsys, monkeypatch)
-    assert seen[0] is None  # the default segmenter (dark_rim off)
-    assert seen[1].dark_rim == 0.6 and seen[1].background_memory > 0
+    assert seen[0] is None  # the default segmenter (the dark rim labelled, not fitted)
+    assert seen[1].dark_rim == 0.6 and seen[1].dark_rim_in_mask and seen[1].background_memory > 0
 
 
 def test_nearest_labels_turns_the_overlap_order_off(seq, tmp_path, capsys, monkeypatch):

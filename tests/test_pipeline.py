@@ -550,3 +550,29 @@ def test_no_reader_process_inside_a_daemonic_process(seq, tmp_path, monkeypatch)
         run_sequence(seq.frames[:2], tmp_path / "a", reader="process")
     run_sequence(seq.frames[:2], tmp_path / "b", options=FAST, spacing=5.0)  # auto: the thread
     assert sorted(p.name for p in (tmp_path / "b" / "labels").iterdir()) == ["0000.png", "0001.png"]
+
+
+def test_a_dark_rim_is_labelled_but_not_fitted(tmp_path):
+    """A magenta arm on near-black lit from above: its lower rim sinks into the background.
+    The segmenter finds it by its profile (``Segmentation.rim``) and the labels take it, while
+    the outline the parts are fitted to is the silhouette's without it: the same parts and
+    joints as with the test off, more of the object labelled, hardly any background."""
+    from torch_artseg.data import Background, Lighting, render_chain
+    from torch_artseg.io import Segmenter
+
+    a = np.radians(np.minimum(4.0 * np.arange(6.0), 60.0))
+    seq = render_chain(lengths=[70, 60], radii=[[7.0, 7.0], [7.0, 7.0]], joint_angles=a[:, None],
+                       base_xy=(90.0, 140.0), base_angle=-0.2, object_rgb=(0.95, 0.55, 0.95),
+                       background=Background(rgb=(0.055, 0.055, 0.055)),
+                       lighting=Lighting(direction=(0.0, -0.8, 0.6), ambient=0.12), seed=5)
+    outs = {}
+    for name, seg in (("off", Segmenter(dark_rim=None)), ("on", Segmenter())):
+        run_sequence(seq.frames, tmp_path / name, options=FAST, spacing=3.0, segmenter=seg)
+        outs[name] = tmp_path / name
+    for table in ("parts.csv", "joints.csv"):
+        assert read_rows(outs["on"] / table) == read_rows(outs["off"] / table)
+    for i in range(len(a)):
+        on, off = (read_label(outs[k] / "labels" / f"{i:04d}.png") for k in ("on", "off"))
+        obj = seq.labels[i] > 0
+        assert ((on > 0) & obj).sum() >= ((off > 0) & obj).sum() + 0.03 * obj.sum()
+        assert ((on > 0) & ~obj).sum() <= ((off > 0) & ~obj).sum() + 0.01 * obj.sum()

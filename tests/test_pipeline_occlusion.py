@@ -91,3 +91,30 @@ def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
     np.testing.assert_array_equal(occ[~cut], clear[~cut])
     none = _frame_labels(frame, visible, caps, [], fill=False)[1]
     assert (none[missed] == 0).all()
+
+
+def test_frame_labels_give_a_dark_rim_to_its_nearest_part():
+    """A dark rim the segmenter left out of the silhouette (``Segmentation.rim``) is labelled
+    with its nearest part, away from an occluder's cut and within a part's reach; the
+    nearest-capsule labels that the occluder test learns from are those of the silhouette
+    alone."""
+    from torch_artseg.pipeline import _frame_labels
+    from torch_artseg.segmentation.labels import AxisSegment
+
+    H, W = 80, 120
+    caps = [AxisSegment(1, np.array([15.0, 40.0]), np.array([60.0, 40.0]), 7.0),
+            AxisSegment(2, np.array([60.0, 40.0]), np.array([105.0, 40.0]), 7.0)]
+    yy, xx = np.mgrid[0:H, 0:W]
+    visible = (np.abs(yy - 40) <= 6) & (xx >= 15) & (xx <= 105)
+    rim = (yy >= 47) & (yy <= 48) & (xx >= 20) & (xx <= 100)  # two rows beyond the lower edge
+    far = (yy >= 60) & (yy <= 61) & (xx >= 30) & (xx <= 40)  # beyond a part's reach
+    frame = np.zeros((H, W, 3), np.uint8)
+    base_near, base = _frame_labels(frame, visible, caps, [])
+    near, labels = _frame_labels(frame, visible, caps, [], rim=rim | far)
+    np.testing.assert_array_equal(near, base_near)  # the silhouette's own labels
+    np.testing.assert_array_equal(labels[~(rim | far)], base[~(rim | far)])
+    assert (labels[rim & (xx <= 55)] == 1).all() and (labels[rim & (xx >= 65)] == 2).all()
+    assert (labels[far] == 0).all()
+    cut = (xx >= 80) & (xx <= 103)
+    _, occ = _frame_labels(frame, visible, caps, [], cut=cut, rim=rim)
+    assert (occ[rim & cut] == 0).all() and (occ[rim & ~cut & (xx <= 55)] == 1).all()

@@ -129,9 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "in earlier frames (by default a fixed camera is assumed, and a background "
                           "blotch the object moves onto is known from before)")
     fit.add_argument("--dark-rim", action="store_true",
-                     help="take back a shaded rim that sinks into a dark or grey background by its "
-                          "profile (Segmenter(dark_rim=0.6); off by default: it recovers such rims, "
-                          "but moved the joints of other sequences both ways)")
+                     help="fit the shaded rim that sinks into a dark or grey background, taken back "
+                          "by its profile, as the object's outline (Segmenter(dark_rim_in_mask=True); "
+                          "by default that rim is labelled but not fitted: fitting it moved the "
+                          "joints of other sequences both ways)")
     fit.add_argument("--nearest-labels", action="store_true",
                      help="label the pixels where two joined parts overlap by the nearest part's "
                           "surface always (by default the shading shows, per joint, whether one part "
@@ -187,7 +188,7 @@ def _segmenter(args):
     if getattr(args, "moving_camera", False):
         options["background_memory"] = 0
     if getattr(args, "dark_rim", False):
-        options["dark_rim"] = 0.6
+        options["dark_rim_in_mask"] = True
     if not options:
         return None
     from .io import Segmenter

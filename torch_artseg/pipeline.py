@@ -248,7 +248,8 @@ def _outlines(state: FrameState, n: int) -> list[tuple[int, np.ndarray]]:
 
 def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
                  pairs: Sequence[tuple[int, int, np.ndarray]], *, fill: bool = True,
-                 cut: np.ndarray | None = None, order: OverlapOrder | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 cut: np.ndarray | None = None, order: OverlapOrder | None = None,
+                 rim: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One frame's part labels (step 4 of :func:`run_sequence`).
 
     Args:
@@ -268,21 +269,32 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
         order: an :class:`~torch_artseg.segmentation.overlap.OverlapOrder` that learns
             from this frame and relabels the joints whose front part it knows; None: the
             nearest rule everywhere.
+        rim: ``bool (H, W)`` or None (default): a dark rim next to the silhouette that is the
+            object's but not in its outline (:attr:`~torch_artseg.io.Segmentation.rim`):
+            labelled with the nearest part within the usual margin, away from ``cut``.
 
     Returns:
-        ``(near, labels)``, ``uint8 (H, W)`` each: the nearest-capsule labels and the final ones.
+        ``(near, labels)``, ``uint8 (H, W)`` each: the nearest-capsule labels of the
+        silhouette (the rim left out) and the final labels.
     """
     near = label_pixels(visible, caps, fill=fill)
+    seen = near
+    if rim is not None:
+        rim = rim & (near == 0) if cut is None else rim & (near == 0) & ~cut
+        if rim.any():
+            seen = np.where(rim, label_pixels(rim, caps), near)
+            visible = visible | (rim & (seen > 0))
     if cut is not None:
         near = np.where(cut & ~visible, 0, near)
-    labels = near
-    rest = visible & (near == 0)
+        seen = np.where(cut & ~visible, 0, seen)
+    labels = seen
+    rest = visible & (seen == 0)
     if cut is not None:
         rest &= ~cut
     if rest.any():
-        rest &= components_touching(visible, near > 0)
+        rest &= components_touching(visible, seen > 0)
     if rest.any():
-        labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), near)
+        labels = np.where(rest, label_pixels(rest, caps, margin=math.inf), seen)
     if order is not None and pairs:
         order.update(frame, labels, caps, pairs, exclude=cut)
         labels = order.apply(labels, visible, caps, pairs)
@@ -541,13 +553,13 @@ def run_sequence(
                 raise InputError(f"mask of frame {label} has shape {mask.shape}; expected ({h}, {w})")
             if not mask.any():
                 raise InputError(f"no object in frame {label}: its mask is empty")
-            return frame, mask, None, None, None
+            return frame, mask, None, None, None, None
         s = seg.segment(frame, name=label)
         try:  # the outline of the silhouette as it is, used unless the occluder test cuts it
             outline = _outline(s.mask, s.score, spacing)
         except ValueError:  # an outline that cannot be drawn is reported on the main thread
             outline = None
-        return frame, s.mask, s.score, s.background, outline
+        return frame, s.mask, s.score, s.background, outline, s.rim
 
     # reading and separating the next frames overlaps with the tracker's work on this one
     reader = (_ProcessPrefetch if use_process else _Prefetch)(load, n_frames)
@@ -555,7 +567,7 @@ def run_sequence(
         for t in range(n_frames):
             label = _frame_label(t, names)
             try:
-                frame, mask, score, background, outline = reader.get(t)
+                frame, mask, score, background, outline, rim = reader.get(t)
                 raw = mask
                 # 1. silhouette
                 if masks is not None:
@@ -605,7 +617,8 @@ def run_sequence(
                     # the occluder cut out of the silhouette, its edge and its shadow
                     wmax = max(float(c.vertex_widths().max()) for c in caps)
                     cut = within_distance((raw & ~visible) | occ.foreign, wmax)
-                near, labels = _frame_labels(frame, visible, caps, pairs, fill=masks is None, cut=cut, order=order)
+                near, labels = _frame_labels(frame, visible, caps, pairs, fill=masks is None, cut=cut,
+                                             order=order, rim=rim)
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc

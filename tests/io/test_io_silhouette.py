@@ -204,14 +204,18 @@ def test_shaded_rim_off_when_the_object_has_the_background_hue():
     """A grey cylinder on a grey background: the shading line passes through the background
     colour, shade cannot be told from background by colour, and the colour test adds
     nothing; the profile test (``dark_rim``) takes part of the dark rim back, and nothing
-    beyond the cylinder."""
+    beyond the cylinder: by default apart from the mask (``Segmentation.rim``), with
+    ``dark_rim_in_mask`` in it."""
     frame, inside = _shaded_cylinder((0.3, 0.3, 0.3), (0.9, 0.9, 0.9), seed=4)
-    colour_only = Segmenter().segment(frame).mask  # dark_rim is off by default
+    seg = Segmenter().segment(frame)
+    colour_only = seg.mask  # the dark rim is not in the mask by default
     off = Segmenter(shaded_rim=False).segment(frame).mask
     assert (colour_only ^ off).sum() <= 0.005 * inside.sum()
-    on = Segmenter(dark_rim=0.6).segment(frame).mask
+    on = Segmenter(dark_rim_in_mask=True).segment(frame).mask
     assert (on & inside).sum() >= (off & inside).sum() + 0.04 * inside.sum()
     assert (on & ~inside).sum() <= 0.005 * inside.sum()
+    assert seg.rim is not None and not (seg.rim & seg.mask).any()
+    assert ((seg.mask | seg.rim) ^ on).sum() <= 0.002 * inside.sum()  # the same rim either way
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -220,11 +224,17 @@ def test_dark_rim_recovers_the_shaded_side_on_a_dark_background(seed):
     the ambient light, and mixing with the background and shading give the same colours.
     Its profile does tell them apart (a rim pixel is nearly as bright as the pixel inside
     it, a blurred edge pixel much less): with ``dark_rim`` the rim is recovered, nothing
-    spills, and the lit side's edge does not move."""
+    spills, and the lit side's edge does not move. By default that rim is reported apart
+    (``Segmentation.rim``) and the mask is the one without the test."""
     frame, inside = _shaded_cylinder((0.055, 0.055, 0.055), (0.95, 0.55, 0.95), ambient=0.12,
                                      light=(0.0, -0.8), seed=seed)
-    on = Segmenter(dark_rim=0.6).segment(frame).mask
-    off = Segmenter().segment(frame).mask  # dark_rim is off by default
+    on = Segmenter(dark_rim_in_mask=True).segment(frame).mask
+    seg = Segmenter().segment(frame)
+    off = Segmenter(dark_rim=None).segment(frame)
+    assert off.rim is None
+    np.testing.assert_array_equal(seg.mask, off.mask)  # the rim is not in the default mask
+    assert ((seg.mask | seg.rim) ^ on).sum() <= 0.002 * inside.sum()
+    off = off.mask
     rec = lambda m: (m & inside).sum() / inside.sum()  # noqa: E731
     spill = lambda m: (m & ~inside).sum() / inside.sum()  # noqa: E731
     assert rec(off) < 0.92

@@ -876,7 +876,7 @@ def test_a_part_whose_shape_falls_behind_keeps_its_contour(misfit, monkeypatch):
     for that misfit (gate_misfit) and the part keeps its contour and stays on the object;
     without it the part gates out its own data, a tenth of it or more for 10 frames and more
     (on this silhouette it then follows what is left, off the object; with the chain's dark
-    rim kept, ``Segmenter(dark_rim=0.6)``, it stays nearer)."""
+    rim fitted, ``Segmenter(dark_rim_in_mask=True)``, it stays nearer)."""
     t = np.arange(45.0)
     a = np.radians(np.minimum(3.0 * np.clip(t - 5, 0, None), 65))
     seq = render_chain(lengths=[59, 82, 79], radii=[[12.5, 9.5], [7.5, 10.7], [11.1, 7.7]],
@@ -1044,7 +1044,7 @@ def test_an_elastic_rod_cut_by_the_image_border_stays_whole(check):
     contour's turning passes half its bend, so that all three criteria hold from frame
     45. Fitted again without the stiffness (and without the border's points), the part
     explains its data and its bend is smooth: no split. Without that check it splits.
-    (With ``Segmenter(dark_rim=0.6)``, which keeps the rod's dark rim, its error of fit
+    (With ``Segmenter(dark_rim_in_mask=True)``, which fits the rod's dark rim, its error of fit
     stays low enough that it does not split either way.)"""
     from torch_artseg.data import cut_at_base
     from torch_artseg.io import points_inside_image

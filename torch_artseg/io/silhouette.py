@@ -57,6 +57,9 @@ class Segmentation(NamedTuple):
         background: ``float32 (H, W, 3)`` fitted background, RGB in ``[0, 1]``.
         noise: ``float32 (3,)`` noise scale per RGB channel, in ``[0, 1]`` units.
         threshold: the coarse threshold on the normalised distance (noise units).
+        rim: ``bool (H, W)`` or None: the pixels of a dark rim that ``Segmenter(dark_rim=...)``
+            takes for object but leaves out of ``mask`` (``dark_rim_in_mask=False``): object
+            pixels for the labels, not for the outline. None when that test is off.
     """
 
     mask: np.ndarray
@@ -64,6 +67,7 @@ class Segmentation(NamedTuple):
     background: np.ndarray
     noise: np.ndarray
     threshold: float
+    rim: np.ndarray | None = None
 
 
 class _Full(NamedTuple):
@@ -262,31 +266,37 @@ class Segmenter:
             ``weak_threshold`` (default 4) noise units of that average, and is not shadow;
             at most 3 rings are added. Off where the object's colour and the background's
             have the same chromaticity (a shading line through the background): there
-            ``dark_rim``, if set, applies.
+            ``dark_rim`` applies.
         dark_rim: with ``shaded_rim``, where the shading line of the object's colour passes
             through the background (a dark background, or a grey one under a grey object:
             mixing and shading cannot be told apart by colour), the rim is taken back by its
-            profile instead (None, the default: off; 0.6 is the value measured, see below).
-            A pixel next to the object, 4-adjacent to it, joins it when its difference to
-            the background along the colour of its inner neighbours (the object pixels
-            4-adjacent to it) is more than ``dark_rim`` of theirs (both averaged along the ring, 1 px, against the noise): a lower bound
-            of its coverage where the shade only falls towards the rim, the object's colour
-            at a dark rim not being known. It must also differ from the background by more
-            than ``weak_threshold`` (default 4) noise units of that average, lie
-            nearer the mixing of the background and those neighbours than the background
-            darkened down to ``deep_shadow_ratio`` (a cast shadow), and not be shadow; at
-            most 3 rings are added. Half of the neighbours' difference would be the
-            coverage test of an edge that is not blurred; next to a blurred edge the inner
-            neighbour is itself partly background, and 0.5 moved such edges outwards (on
-            the project's chains, before the average along the ring, 0.6 kept 67-90 % of the
-            rim that 0.5 recovered and 30-80 % of the pixels beyond the edge it added). A
-            magenta chain on near-black, lit from one side, lost its dark side's 2-3 px rim:
-            15 % of a thin chain's pixels, 3.4 % with it (labels of that scene's 3-link
-            chains 0.84-0.91, 0.93-0.96 with it). Off by default: the silhouette's pixels
-            it moves, one or two a frame on most sequences, moved the tracker's joints both
-            ways (the second renderer's 48 chains: 2 more of 72 joints beyond 2.5 px; a
-            cropped finger whose tip link leaves the picture: its tip joint 1.9 -> 5.8 px
-            mean), session 29.
+            profile instead (default 0.6, the value measured, see below; None: off). A pixel
+            next to the object, 4-adjacent to it, is rim when its difference to the
+            background along the colour of its inner neighbours (the object pixels
+            4-adjacent to it) is more than ``dark_rim`` of theirs (both averaged along the
+            ring, 1 px, against the noise): a lower bound of its coverage where the shade
+            only falls towards the rim, the object's colour at a dark rim not being known.
+            It must also differ from the background by more than ``weak_threshold``
+            (default 4) noise units of that average, lie nearer the mixing of the
+            background and those neighbours than the background darkened down to
+            ``deep_shadow_ratio`` (a cast shadow), and not be shadow; at most 3 rings are
+            added. Half of the neighbours' difference would be the coverage test of an edge
+            that is not blurred; next to a blurred edge the inner neighbour is itself partly
+            background, and 0.5 moved such edges outwards (on the project's chains, before
+            the average along the ring, 0.6 kept 67-90 % of the rim that 0.5 recovered and
+            30-80 % of the pixels beyond the edge it added). A magenta chain on near-black,
+            lit from one side, lost its dark side's 2-3 px rim: 15 % of a thin chain's
+            pixels, 3.4 % with it. Where the rim goes is ``dark_rim_in_mask``'s choice.
+        dark_rim_in_mask: False (default): the rim found by ``dark_rim`` is reported apart,
+            in :attr:`Segmentation.rim`, and ``mask`` (hence the outline the parts are
+            fitted to) is left as without it; the pipeline labels those pixels with their
+            nearest part. True: the rim joins ``mask``. Fitted, the one or two pixels a
+            frame it moves on most sequences moved the tracker's joints both ways (the
+            second renderer's 48 chains: 2 more of 72 joints beyond 2.5 px; a cropped finger
+            whose tip link leaves the picture: its tip joint 1.9 -> 5.8 px mean, session
+            29); labelled only, it took the unlabelled rim of that magenta scene's 3-link
+            chains from 12-14 % of their pixels to 3 % (labels 0.84-0.92 -> 0.92-0.96,
+            session 35).
         deep_shadow_ratio: a darker cast shadow, down to this brightness ratio (default 0.4,
             i.e. up to 60 % darkening; None: off), is taken out of the object where it keeps
             the background's chromaticity and is nearer the background's darkening than the
@@ -363,7 +373,8 @@ class Segmenter:
         weak_threshold: float | None = 4.0,
         edge_contrast: str = "interior",
         shaded_rim: bool = True,
-        dark_rim: float | None = None,
+        dark_rim: float | None = 0.6,
+        dark_rim_in_mask: bool = False,
         local_background: bool = True,
         deep_shadow_ratio: float | None = 0.4,
         max_shadow_fraction: float = 1.0 / 3.0,
@@ -379,6 +390,7 @@ class Segmenter:
         if dark_rim is not None and not 0.0 < dark_rim < 1.0:
             raise ValueError(f"dark_rim: expected None or a fraction in (0, 1), got {dark_rim!r}")
         self.dark_rim = None if dark_rim is None else float(dark_rim)
+        self.dark_rim_in_mask = bool(dark_rim_in_mask)
         self.local_background = bool(local_background)
         if not 0.0 < contrast_fraction < 1.0:
             raise ValueError(f"contrast_fraction: expected in (0, 1), got {contrast_fraction}")
@@ -466,6 +478,7 @@ class Segmenter:
         self._fine_border = ((rr < bw) | (rr >= h - bw) | (cc < bw) | (cc >= w - bw)).ravel()
         self._kernel3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
         self._kernel5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+        self._kernel7 = cv2.getStructuringElement(cv2.MORPH_RECT, (7, 7))
 
     # ------------------------------------------------------------------ background fit
 
@@ -781,10 +794,13 @@ class Segmenter:
         mask = (((score > 0.5) & (region > 0)) | (core > 0)).astype(np.uint8)
         if self.weak_threshold is not None:
             mask = self._grow_faint(mask, z, score, img, bg)
+        rim = None
         if self.shaded_rim:
-            mask = self._grow_shaded(mask, score, img, bg, noise)
+            mask, rim = self._grow_shaded(mask, score, img, bg, noise)
         if deep is not None:
             mask[deep] = 0  # the rim growths test shadow only down to shadow_ratio
+            if rim is not None:
+                rim[deep] = False
         mask, big = _keep_components(mask, self.keep_ratio, self.rim_gap, bridge=True)
         soft = None
         if self.soft_edge is not None:
@@ -800,12 +816,16 @@ class Segmenter:
                 f"cannot separate the object from the background in {what}: the object would "
                 f"cover {frac:.0%} of the image (expected at most {self.max_area:.0%})"
             )
+        if rim is not None:
+            # a dark rim around the object's outline as finally kept (3 rings at most)
+            rim &= (mask == 0) & (cv2.dilate(mask, self._kernel7) > 0)
         seg = Segmentation(
             mask=mask.astype(bool),
             score=score,
             background=bg,
             noise=noise.copy(),
             threshold=float(t_low),
+            rim=rim,
         )
         return _Full(seg, z, t_mid, cv2.dilate(mask, self._kernel5), poly, shadow, z_poly, t_poly, soft)
 
@@ -973,24 +993,31 @@ class Segmenter:
         return grown
 
     def _grow_shaded(self, mask: np.ndarray, score: np.ndarray, img: np.ndarray, bg: np.ndarray,
-                     noise: np.ndarray) -> np.ndarray:
+                     noise: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Add the object's shaded rim (see ``shaded_rim`` and ``dark_rim``), in the object's
-        bounding box."""
+        bounding box. Returns the grown mask and the dark rim left out of it (``bool (H, W)``;
+        None unless ``dark_rim`` is set and ``dark_rim_in_mask`` is False)."""
         x0, y0, x1, y1 = _box_around(mask, 8)
         box = (slice(y0, y1), slice(x0, x1))
         min_distance = 4.0 if self.weak_threshold is None else float(self.weak_threshold)
         img_b, bg_b = np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box])
         grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), img_b, bg_b, noise,
                                  min_distance=min_distance, shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
+        rim = None
         if self.dark_rim is not None:
-            grown = _grow_dark_rim_box(grown, img_b, bg_b, noise, coverage=self.dark_rim,
-                                       min_distance=min_distance, shadow_ratio=self.shadow_ratio,
-                                       deep_ratio=self.deep_shadow_ratio or self.shadow_ratio)
+            dark = _grow_dark_rim_box(grown, img_b, bg_b, noise, coverage=self.dark_rim,
+                                      min_distance=min_distance, shadow_ratio=self.shadow_ratio,
+                                      deep_ratio=self.deep_shadow_ratio or self.shadow_ratio)
+            if self.dark_rim_in_mask:
+                grown = dark
+            else:
+                rim = np.zeros(mask.shape, bool)
+                rim[box] = (dark > 0) & (grown == 0)
         out = mask.copy()
         out[box] = grown
         added = (out > 0) & (mask == 0)
         np.putmask(score, added, np.maximum(score, np.float32(0.55)))
-        return out
+        return out, rim
 
     def __call__(self, frame: np.ndarray, *, name: str | None = None) -> np.ndarray:
         """Segment one frame; returns the ``bool (H, W)`` mask (see :meth:`segment`)."""
