@@ -251,6 +251,8 @@ def test_bad_arguments(seq, tmp_path):
         run_sequence(seq.frames[:2], tmp_path / "f", reader="pool")
     with pytest.raises(ValueError, match="image_border"):
         run_sequence(seq.frames[:2], tmp_path / "g", image_border="drop")
+    with pytest.raises(TypeError, match="fill_labels"):
+        run_sequence(seq.frames[:2], tmp_path / "h", fill_labels="yes")
 
 
 def test_auto_spacing():
@@ -576,3 +578,25 @@ def test_a_dark_rim_is_labelled_but_not_fitted(tmp_path):
         obj = seq.labels[i] > 0
         assert ((on > 0) & obj).sum() >= ((off > 0) & obj).sum() + 0.03 * obj.sum()
         assert ((on > 0) & ~obj).sum() <= ((off > 0) & ~obj).sum() + 0.01 * obj.sum()
+
+
+def test_labels_are_the_silhouette_unless_capsules_fill_it(seq, tmp_path):
+    """By default a frame's labels are its silhouette's pixels and the dark rim the segmenter
+    found, nothing else; ``fill_labels=True`` adds the inside of the parts' capsules that the
+    silhouette misses, which on this arm includes background (a capsule fits its data only
+    to within a pixel or so)."""
+    from torch_artseg.io import Segmenter
+
+    frames = seq.frames[:4]
+    run_sequence(frames, tmp_path / "sil", options=FAST, spacing=3.0)
+    run_sequence(frames, tmp_path / "fill", options=FAST, spacing=3.0, fill_labels=True)
+    seg, added = Segmenter(), 0
+    for i in range(len(frames)):
+        s = seg.segment(frames[i])
+        evidence = s.mask | s.rim
+        sil = read_label(tmp_path / "sil" / "labels" / f"{i:04d}.png") > 0
+        fill = read_label(tmp_path / "fill" / "labels" / f"{i:04d}.png") > 0
+        assert not (sil & ~evidence).any()
+        assert not (sil & ~fill).any()
+        added += int((fill & ~evidence).sum())
+    assert added > 0

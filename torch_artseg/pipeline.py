@@ -400,6 +400,7 @@ def run_sequence(
     reader: str = "auto",
     overlap: OverlapOrder | bool = True,
     image_border: str = "cut",
+    fill_labels: bool = False,
 ) -> RunSummary:
     """Run active part decomposition on a sequence and write the results folder.
 
@@ -455,6 +456,13 @@ def run_sequence(
             corners next to them are not taken for kinks. ``"keep"``: they are the
             object's outline for every part. Frames whose silhouette does not touch
             the border are the same either way.
+        fill_labels: also label the pixels inside a part's capsule that the silhouette
+            misses (away from an occluder's cut; never with ``masks``). Default False: the
+            labels are the silhouette's pixels and the dark rim the segmenter found
+            (:attr:`~torch_artseg.io.Segmentation.rim`). Filling was the default until
+            session 35: it gained 0-1 % of the object's pixels, a lost edge row, but labelled
+            background wherever a capsule fits its data only roughly (an elastic rod bent
+            beyond its model's bending: 15 % of its area, a part across two links: 47 %).
 
     Returns:
         :class:`RunSummary`; ``summary`` is what ``DIR/summary.json`` holds: the keys of
@@ -486,6 +494,8 @@ def run_sequence(
     if on_frame is not None and not callable(on_frame):
         raise TypeError(f"on_frame: expected a callable(frame_index, state, contour, labels), "
                         f"got {type(on_frame).__name__}")
+    if not isinstance(fill_labels, bool):
+        raise TypeError(f"fill_labels: expected a bool, got {type(fill_labels).__name__}")
     if image_border not in ("cut", "keep"):
         raise ValueError(f"image_border: expected 'cut' or 'keep', got {image_border!r}")
     if reader not in ("auto", "process", "thread"):
@@ -617,8 +627,8 @@ def run_sequence(
                     # the occluder cut out of the silhouette, its edge and its shadow
                     wmax = max(float(c.vertex_widths().max()) for c in caps)
                     cut = within_distance((raw & ~visible) | occ.foreign, wmax)
-                near, labels = _frame_labels(frame, visible, caps, pairs, fill=masks is None, cut=cut,
-                                             order=order, rim=rim)
+                near, labels = _frame_labels(frame, visible, caps, pairs, fill=fill_labels and masks is None,
+                                             cut=cut, order=order, rim=rim)
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
