@@ -89,8 +89,12 @@ def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
     assert (occ[bump] == 2).all()  # away from the cut: its nearest part
     assert (occ[bump_cut] == near_o[bump_cut]).all() and (occ[bump_cut] == 0).any()  # in it: none
     np.testing.assert_array_equal(occ[~cut], clear[~cut])
-    none = _frame_labels(frame, visible, caps, [], fill=False)[1]
-    assert (none[missed] == 0).all()
+    near_n, none = _frame_labels(frame, visible, caps, [], fill=False)
+    assert (none[missed] == 0).all() and (near_n[missed] == 0).all()
+    # the nearest-capsule labels may keep the capsules' inside while the labels do not
+    near_f, none_f = _frame_labels(frame, visible, caps, [], fill=False, fill_near=True)
+    np.testing.assert_array_equal(near_f, near)
+    np.testing.assert_array_equal(none_f, none)
 
 
 def test_frame_labels_give_a_dark_rim_to_its_nearest_part():

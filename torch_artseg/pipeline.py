@@ -248,8 +248,8 @@ def _outlines(state: FrameState, n: int) -> list[tuple[int, np.ndarray]]:
 
 def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
                  pairs: Sequence[tuple[int, int, np.ndarray]], *, fill: bool = True,
-                 cut: np.ndarray | None = None, order: OverlapOrder | None = None,
-                 rim: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 fill_near: bool | None = None, cut: np.ndarray | None = None,
+                 order: OverlapOrder | None = None, rim: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One frame's part labels (step 4 of :func:`run_sequence`).
 
     Args:
@@ -259,6 +259,8 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
         pairs: ``(part_a, part_b, joint (2,))`` of each established joint.
         fill: also label a capsule's inside that the silhouette misses (a low-contrast
             edge it lost; default True).
+        fill_near: whether the returned nearest-capsule labels include that inside
+            (default: as ``fill``).
         cut: ``bool (H, W)`` or None (default): the pixels near an occluder cut out of the
             silhouette. None: all of the silhouette is the object, and a pixel that no
             capsule reaches (a bend the model follows only roughly) still belongs to its
@@ -275,14 +277,18 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
 
     Returns:
         ``(near, labels)``, ``uint8 (H, W)`` each: the nearest-capsule labels of the
-        silhouette (the rim left out) and the final labels.
+        silhouette (the rim left out; a capsule's inside with ``fill_near``), from which
+        the pipeline's occluder test learns the object's colours, and the final labels.
     """
-    near = label_pixels(visible, caps, fill=fill)
-    seen = near
+    fill_near = fill if fill_near is None else fill_near
+    near = label_pixels(visible, caps, fill=fill or fill_near)
+    seen = near if fill else np.where(visible, near, 0)  # a capsule's inside is all outside `visible`
+    if not fill_near:
+        near = seen
     if rim is not None:
-        rim = rim & (near == 0) if cut is None else rim & (near == 0) & ~cut
+        rim = rim & (seen == 0) if cut is None else rim & (seen == 0) & ~cut
         if rim.any():
-            seen = np.where(rim, label_pixels(rim, caps), near)
+            seen = np.where(rim, label_pixels(rim, caps), seen)
             visible = visible | (rim & (seen > 0))
     if cut is not None:
         near = np.where(cut & ~visible, 0, near)
@@ -627,8 +633,10 @@ def run_sequence(
                     # the occluder cut out of the silhouette, its edge and its shadow
                     wmax = max(float(c.vertex_widths().max()) for c in caps)
                     cut = within_distance((raw & ~visible) | occ.foreign, wmax)
+                # (the occluder test learns the object's colours from the capsules' inside too,
+                # filled or not: as it has since session 2)
                 near, labels = _frame_labels(frame, visible, caps, pairs, fill=fill_labels and masks is None,
-                                             cut=cut, order=order, rim=rim)
+                                             fill_near=masks is None, cut=cut, order=order, rim=rim)
                 overlay = draw_overlay(frame, parts=outlines, joints=joints_xy)
             except (ValueError, TypeError) as exc:
                 raise RuntimeError(f"fitting frame {label} failed: {type(exc).__name__}: {exc}") from exc
