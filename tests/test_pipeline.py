@@ -580,17 +580,16 @@ def test_a_dark_rim_is_labelled_but_not_fitted(tmp_path):
         assert ((on > 0) & ~obj).sum() <= ((off > 0) & ~obj).sum() + 0.01 * obj.sum()
 
 
-def test_labels_are_the_silhouette_unless_capsules_fill_it(seq, tmp_path):
-    """By default a frame's labels are its silhouette's pixels and the dark rim the segmenter
-    found, nothing else; ``fill_labels=True`` adds the inside of the parts' capsules that the
-    silhouette misses, which on this arm includes background (a capsule fits its data only
-    to within a pixel or so)."""
+def test_labels_without_fill_are_the_silhouette_and_its_rim(seq, tmp_path):
+    """With ``fill_labels=False`` a frame's labels are its silhouette's pixels and the dark
+    rim the segmenter found, nothing else; by default the parts' capsules also fill what
+    the silhouette misses where it surrounds it, a superset."""
     from torch_artseg.io import Segmenter
 
     frames = seq.frames[:4]
-    run_sequence(frames, tmp_path / "sil", options=FAST, spacing=3.0)
-    run_sequence(frames, tmp_path / "fill", options=FAST, spacing=3.0, fill_labels=True)
-    seg, added = Segmenter(), 0
+    run_sequence(frames, tmp_path / "sil", options=FAST, spacing=3.0, fill_labels=False)
+    run_sequence(frames, tmp_path / "fill", options=FAST, spacing=3.0)
+    seg = Segmenter()
     for i in range(len(frames)):
         s = seg.segment(frames[i])
         evidence = s.mask | s.rim
@@ -598,5 +597,4 @@ def test_labels_are_the_silhouette_unless_capsules_fill_it(seq, tmp_path):
         fill = read_label(tmp_path / "fill" / "labels" / f"{i:04d}.png") > 0
         assert not (sil & ~evidence).any()
         assert not (sil & ~fill).any()
-        added += int((fill & ~evidence).sum())
-    assert added > 0
+        assert (fill & ~evidence).sum() <= 0.01 * evidence.sum()

@@ -122,3 +122,27 @@ def test_frame_labels_give_a_dark_rim_to_its_nearest_part():
     cut = (xx >= 80) & (xx <= 103)
     _, occ = _frame_labels(frame, visible, caps, [], cut=cut, rim=rim)
     assert (occ[rim & cut] == 0).all() and (occ[rim & ~cut & (xx <= 55)] == 1).all()
+
+
+def test_frame_labels_fill_a_notch_but_not_beyond_the_outline():
+    """With ``fill``, a capsule's inside that the silhouette misses is labelled where the
+    silhouette surrounds it (a streak along the link that its shading cut out, open at one
+    end) but not where the capsule reaches beyond the silhouette's outline (a fit wider
+    than the object); ``fill_near`` keeps the whole inside in the nearest-capsule labels."""
+    from torch_artseg.pipeline import _frame_labels
+    from torch_artseg.segmentation.labels import AxisSegment
+
+    H, W = 80, 120
+    caps = [AxisSegment(1, np.array([15.0, 40.0]), np.array([105.0, 40.0]), 8.0)]
+    yy, xx = np.mgrid[0:H, 0:W]
+    visible = (np.abs(yy - 40) <= 5) & (xx >= 15) & (xx <= 105)  # 3 px narrower than the capsule
+    notch = (yy >= 42) & (yy <= 43) & (xx >= 40) & (xx <= 60)
+    visible &= ~notch
+    visible &= ~((yy >= 42) & (yy <= 45) & (xx >= 58) & (xx <= 60))  # its open end
+    beyond = (np.abs(yy - 40) >= 6) & (np.abs(yy - 40) <= 7) & (xx >= 25) & (xx <= 95)
+    frame = np.zeros((H, W, 3), np.uint8)
+    near, labels = _frame_labels(frame, visible, caps, [])
+    assert (labels[notch & (xx <= 56)] == 1).all()
+    assert (labels[beyond] == 0).all() and (near[beyond] == 1).all()
+    near_n, off = _frame_labels(frame, visible, caps, [], fill=False)
+    assert (off[notch & ~visible] == 0).all() and (near_n[beyond] == 0).all()

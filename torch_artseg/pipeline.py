@@ -257,10 +257,13 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
         visible: ``bool (H, W)`` the object's visible silhouette.
         caps: the parts' capsules (:func:`~torch_artseg.segmentation.labels.capsules`).
         pairs: ``(part_a, part_b, joint (2,))`` of each established joint.
-        fill: also label a capsule's inside that the silhouette misses (a low-contrast
-            edge it lost; default True).
-        fill_near: whether the returned nearest-capsule labels include that inside
-            (default: as ``fill``).
+        fill: also label a capsule's inside that the silhouette misses where the
+            silhouette surrounds it: within the silhouette's closing by half the thinnest
+            part's half-width (a notch or a hole that a link's shading cut out of it;
+            default True). Beyond the silhouette's outline a capsule's inside is labelled
+            by nobody: there it is where the fit is off, not evidence of the object.
+        fill_near: whether the returned nearest-capsule labels include a capsule's whole
+            inside that the silhouette misses (default: as ``fill``).
         cut: ``bool (H, W)`` or None (default): the pixels near an occluder cut out of the
             silhouette. None: all of the silhouette is the object, and a pixel that no
             capsule reaches (a bend the model follows only roughly) still belongs to its
@@ -282,7 +285,13 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
     """
     fill_near = fill if fill_near is None else fill_near
     near = label_pixels(visible, caps, fill=fill or fill_near)
-    seen = near if fill else np.where(visible, near, 0)  # a capsule's inside is all outside `visible`
+    keep = visible  # a capsule's inside that the silhouette misses is all outside it
+    if fill and caps:
+        # only where the silhouette surrounds it: within its closing by half the thinnest
+        # part's half-width (a notch or hole that a link's shading cut), not beyond its outline
+        r = 0.5 * min(float(c.half_width) for c in caps)
+        keep = visible | ~within_distance(~within_distance(visible, r), r)
+    seen = np.where(keep, near, 0)
     if not fill_near:
         near = seen
     if rim is not None:
@@ -406,7 +415,7 @@ def run_sequence(
     reader: str = "auto",
     overlap: OverlapOrder | bool = True,
     image_border: str = "cut",
-    fill_labels: bool = False,
+    fill_labels: bool = True,
 ) -> RunSummary:
     """Run active part decomposition on a sequence and write the results folder.
 
@@ -463,10 +472,12 @@ def run_sequence(
             object's outline for every part. Frames whose silhouette does not touch
             the border are the same either way.
         fill_labels: also label the pixels inside a part's capsule that the silhouette
-            misses (away from an occluder's cut; never with ``masks``). Default False: the
-            labels are the silhouette's pixels and the dark rim the segmenter found
-            (:attr:`~torch_artseg.io.Segmentation.rim`). Filling was the default until
-            session 35: it gained 0-1 % of the object's pixels, a lost edge row, but labelled
+            misses where the silhouette surrounds them (its closing by half the thinnest
+            part's half-width: a streak or hole that a link's shading cut; away from an
+            occluder's cut; never with ``masks``). Default True. False: the labels are the
+            silhouette's pixels and the dark rim the segmenter found
+            (:attr:`~torch_artseg.io.Segmentation.rim`) only. Until session 35 a capsule's
+            whole inside was filled, beyond the silhouette's outline too: that labelled
             background wherever a capsule fits its data only roughly (an elastic rod bent
             beyond its model's bending: 15 % of its area, a part across two links: 47 %).
 
