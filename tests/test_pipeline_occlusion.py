@@ -95,6 +95,10 @@ def test_frame_labels_fill_and_rest_only_away_from_an_occluders_cut():
     near_f, none_f = _frame_labels(frame, visible, caps, [], fill=False, fill_near=True)
     np.testing.assert_array_equal(near_f, near)
     np.testing.assert_array_equal(none_f, none)
+    # and the other way round: the labels filled, the nearest-capsule labels the silhouette's
+    near_s, clear_s = _frame_labels(frame, visible, caps, [], fill=True, fill_near=False)
+    np.testing.assert_array_equal(near_s, near_n)
+    np.testing.assert_array_equal(clear_s, clear)
 
 
 def test_frame_labels_give_a_dark_rim_to_its_nearest_part():

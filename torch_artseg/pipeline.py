@@ -293,7 +293,7 @@ def _frame_labels(frame: np.ndarray, visible: np.ndarray, caps: Sequence[Any],
         keep = visible | ~within_distance(~within_distance(visible, r), r)
     seen = np.where(keep, near, 0)
     if not fill_near:
-        near = seen
+        near = np.where(visible, near, 0)
     if rim is not None:
         rim = rim & (seen == 0) if cut is None else rim & (seen == 0) & ~cut
         if rim.any():
