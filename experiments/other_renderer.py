@@ -105,7 +105,12 @@ def render(seq, rng: np.random.Generator, style: dict, occluder: dict | None = N
     V = seq.link_axes  # (T, K+1, 2): base end, joints, tip
     K = V.shape[1] - 1
     radii = seq.radii[:, 0]
-    yy, xx = np.mgrid[0:H * SS, 0:W * SS] / SS
+    # supersample (i, j) lies at ((j + 0.5) / SS - 0.5, (i + 0.5) / SS - 0.5) in image
+    # coordinates (pixel centres at integers): each pixel's SS x SS block averages around
+    # its centre, as the ground truth's coordinates mean (until session 36 the grid was
+    # j / SS, which shifted the frames by (SS - 1) / (2 SS) = 0.375 px in x and y)
+    iy, ix = np.mgrid[0:H * SS, 0:W * SS].astype(np.float64)
+    xx, yy = (ix + 0.5) / SS - 0.5, (iy + 0.5) / SS - 0.5
     # background: a gradient in a random direction, low-frequency blotches, optional texture
     ang = rng.uniform(0, 2 * math.pi)
     base = rng.uniform(0.25, 0.8)
@@ -128,16 +133,17 @@ def render(seq, rng: np.random.Generator, style: dict, occluder: dict | None = N
         lab = np.zeros((H * SS, W * SS), np.uint8)
         shade = np.zeros((H * SS, W * SS), np.float32)
         for k in range(K):
-            a, b = V[t, k] * SS, V[t, k + 1] * SS
+            a, b = (V[t, k] + 0.5) * SS - 0.5, (V[t, k + 1] + 0.5) * SS - 0.5  # supersample indices
             r = radii[k] * SS
             m = np.zeros_like(lab)
-            pa, pb = tuple(int(v) for v in np.round(a)), tuple(int(v) for v in np.round(b))
-            cv2.line(m, pa, pb, 1, int(round(2 * r)), cv2.LINE_8)
-            cv2.circle(m, pa, int(round(r)), 1, -1)
-            cv2.circle(m, pb, int(round(r)), 1, -1)
+            # end points and cap radii to 1/8 of a supersample (OpenCV's fixed-point shift)
+            pa, pb = tuple(int(v) for v in np.round(a * 8)), tuple(int(v) for v in np.round(b * 8))
+            cv2.line(m, pa, pb, 1, int(round(2 * r)), cv2.LINE_8, 3)
+            cv2.circle(m, pa, int(round(r * 8)), 1, -1, cv2.LINE_8, 3)
+            cv2.circle(m, pb, int(round(r * 8)), 1, -1, cv2.LINE_8, 3)
             u = (b - a) / np.linalg.norm(b - a)
             n = np.array([-u[1], u[0]])
-            s = np.clip(((xx * SS - a[0]) * n[0] + (yy * SS - a[1]) * n[1]) / r, -1, 1)
+            s = np.clip(((ix - a[0]) * n[0] + (iy - a[1]) * n[1]) / r, -1, 1)
             lam = amb + (1 - amb) * (s * math.cos(elev) * float(n @ light)
                                      + np.sqrt(1 - s * s) * math.sin(elev) * 1.17)
             lam = np.clip(lam, style.get("floor", 0.15), 1.2)
@@ -181,7 +187,7 @@ def render(seq, rng: np.random.Generator, style: dict, occluder: dict | None = N
             _, enc = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, style["jpeg"]])
             u8 = cv2.imdecode(enc, cv2.IMREAD_COLOR)[..., ::-1]
         frames.append(u8)
-        labels.append(lab[SS // 2::SS, SS // 2::SS])  # the label at each pixel's centre
+        labels.append(lab[SS // 2::SS, SS // 2::SS])  # the label within 1 / (2 SS) px of each pixel's centre
         occ_masks.append(om[SS // 2::SS, SS // 2::SS])
     return np.stack(frames), np.stack(labels), np.stack(occ_masks)
 
