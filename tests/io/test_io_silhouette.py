@@ -200,6 +200,40 @@ def test_shaded_rim_recovers_the_dark_side(seed):
     assert ((on ^ off) & upper).sum() <= 0.01 * inside.sum()
 
 
+def _jpeg(frame: np.ndarray, quality: int = 80) -> np.ndarray:
+    """``frame`` through OpenCV's JPEG (4:2:0 chroma subsampling) and back."""
+    _, enc = cv2.imencode(".jpg", frame[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(enc, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shaded_rim_step_keeps_a_jpeg_chroma_halo_out(seed):
+    """A light-blue cylinder on a dark background, lit from above, through JPEG: the
+    chroma, kept at half resolution, tints the 2-3 background pixels beyond the sharp lit
+    edge with the object's hue at the background's brightness, which the colour test
+    unmixes as a deep shade of the object. Each of them carries little of its inner
+    neighbours' difference from the background (``shaded_rim_step``): left out, the lit
+    side's edge stays where it is, while the dark side's rim is still taken back. Off by
+    default."""
+    frame, inside = _shaded_cylinder((0.11, 0.12, 0.09), (0.5, 0.68, 0.74), ambient=0.2, seed=seed)
+    frame = _jpeg(frame)
+    upper = np.zeros_like(inside)
+    upper[:50] = True  # the lit side
+    n = inside.sum()
+    old = Segmenter().segment(frame).mask
+    new = Segmenter(shaded_rim_step=0.3).segment(frame).mask
+    off = Segmenter(shaded_rim=False).segment(frame).mask
+    assert (old & ~inside & upper).sum() > 0.12 * n  # the halo, without the step test
+    assert (new & ~inside & upper).sum() < 0.04 * n
+    assert (new & ~inside).sum() < 0.06 * n
+    assert (inside & ~off & ~upper).sum() > 0.10 * n  # the dark rim, lost without the colour test
+    assert (inside & ~new & ~upper).sum() < 0.01 * n  # ... kept with the step test
+    np.testing.assert_array_equal(old, Segmenter(shaded_rim_step=None).segment(frame).mask)
+    for bad in (0.0, 1.0, -0.3):
+        with pytest.raises(ValueError, match="shaded_rim_step"):
+            Segmenter(shaded_rim_step=bad)
+
+
 def test_shaded_rim_off_when_the_object_has_the_background_hue():
     """A grey cylinder on a grey background: the shading line passes through the background
     colour, shade cannot be told from background by colour, and the colour test adds

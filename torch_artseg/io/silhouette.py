@@ -267,6 +267,23 @@ class Segmenter:
             at most 3 rings are added. Off where the object's colour and the background's
             have the same chromaticity (a shading line through the background): there
             ``dark_rim`` applies.
+        shaded_rim_step: with ``shaded_rim``, a ring pixel must also carry at least this
+            fraction of its inner neighbours' difference from the background (along their
+            colour, both averaged along the ring), unless it is darker than the background
+            (a shade below its brightness, which no mixing gives); default None: no such
+            test; 0.3 is the value measured. Beyond a sharp edge, the background's pixels
+            carry little of it however they are tinted: JPEG and most video keep the chroma
+            at half resolution, so the 2-3 background pixels beyond a light object's lit
+            edge take its hue at the background's brightness, which the colour test unmixes
+            as a deep shade (on a dark background so does a blurred lit edge's tail). With
+            0.3, on 14 chains of the sizes set in the second renderer's JPEG styles (seeds
+            0-1, session 36), the outline's median distance outside the true edge fell from
+            0.5-1.2 px to within 0.15 px and its mean absolute distance from 0.93 to 0.58 px
+            (mean over the 14); but a rim whose shade
+            crosses the background's brightness gently is lost with the halo (second
+            renderer's ``soft`` style), and on its 48 chains the tracker's joints were no
+            better (sum of the medians 64.9 -> 69.5 px, labels >= 0.95 on 44 -> 42 of 48):
+            hence off by default.
         dark_rim: with ``shaded_rim``, where the shading line of the object's colour passes
             through the background (a dark background, or a grey one under a grey object:
             mixing and shading cannot be told apart by colour), the rim is taken back by its
@@ -373,6 +390,7 @@ class Segmenter:
         weak_threshold: float | None = 4.0,
         edge_contrast: str = "interior",
         shaded_rim: bool = True,
+        shaded_rim_step: float | None = None,
         dark_rim: float | None = 0.6,
         dark_rim_in_mask: bool = False,
         local_background: bool = True,
@@ -387,6 +405,9 @@ class Segmenter:
             raise ValueError(f"edge_contrast: expected 'interior' or 'adjacent', got {edge_contrast!r}")
         self.edge_contrast = edge_contrast
         self.shaded_rim = bool(shaded_rim)
+        if shaded_rim_step is not None and not 0.0 < shaded_rim_step < 1.0:
+            raise ValueError(f"shaded_rim_step: expected None or a fraction in (0, 1), got {shaded_rim_step!r}")
+        self.shaded_rim_step = None if shaded_rim_step is None else float(shaded_rim_step)
         if dark_rim is not None and not 0.0 < dark_rim < 1.0:
             raise ValueError(f"dark_rim: expected None or a fraction in (0, 1), got {dark_rim!r}")
         self.dark_rim = None if dark_rim is None else float(dark_rim)
@@ -1002,7 +1023,8 @@ class Segmenter:
         min_distance = 4.0 if self.weak_threshold is None else float(self.weak_threshold)
         img_b, bg_b = np.ascontiguousarray(img[box]), np.ascontiguousarray(bg[box])
         grown = _grow_shaded_box(np.ascontiguousarray(mask[box]), img_b, bg_b, noise,
-                                 min_distance=min_distance, shadow_ratio=self.shadow_ratio, kernel=self._kernel3)
+                                 min_distance=min_distance, shadow_ratio=self.shadow_ratio, kernel=self._kernel3,
+                                 step=self.shaded_rim_step)
         rim = None
         if self.dark_rim is not None:
             dark = _grow_dark_rim_box(grown, img_b, bg_b, noise, coverage=self.dark_rim,
@@ -1057,6 +1079,7 @@ def _shadow_line_distance(f: np.ndarray, b: np.ndarray, bb: np.ndarray, ratio: f
 
 
 _CROSS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
+_NEIGHBOURS = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.float32)
 
 
 def _grow_dark_rim_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
@@ -1119,7 +1142,7 @@ def _box_around(mask: np.ndarray, margin: int) -> tuple[int, int, int, int]:
 
 def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
                      min_distance: float, shadow_ratio: float | None, kernel: np.ndarray,
-                     rings: int = 3, sigma: float = 1.5) -> np.ndarray:
+                     step: float | None = None, rings: int = 3, sigma: float = 1.5) -> np.ndarray:
     """Grow ``mask (h, w) uint8`` by the pixels of the object's shaded rim, one ring at a time.
 
     All colours are compared in noise units (``noise (3,)`` per channel). ``c``: the local
@@ -1128,7 +1151,13 @@ def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: n
     it never mixes object and background across the edge), with the noise of that average.
     It is unmixed as ``f = (1 - a) b + a s c`` (coverage ``a``, shade ``s``) and joins the
     object when ``a > 0.5``, ``0 <= s <= 1.5``, ``f`` is more than ``min_distance`` noise
-    units from ``b`` and that fit is closer than the background's shadow line.
+    units from ``b`` and that fit is closer than the background's shadow line. With
+    ``step``, also when ``(f - b).(n - b) >= step |n - b|^2`` for ``n`` the mean colour of
+    its 8 neighbours already in the mask, averaged along the ring like ``f``: it
+    carries at least ``step`` of their difference from the background (a pixel beyond a
+    sharp edge, however tinted, carries little of it), or it is darker than the background
+    along ``c`` by more than ``min_distance`` noise units of its average (a shade below the
+    background's brightness, which no mixing of object and background gives).
     """
     wts = (1.0 / noise.astype(np.float32)).reshape(1, 1, 3)
     imgw = img * wts
@@ -1169,6 +1198,17 @@ def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: n
         beta = (-bc * rb + bb * rc) / det  # coverage * shade
         ok = (ok_det & (np.linalg.norm(d, axis=-1) > min_distance * scale) & (a > 0.5)
               & (beta >= 0.0) & (beta <= 1.5 * a) & (d_bg_line > min_distance * scale))
+        if step is not None:
+            gf = grown.astype(np.float32)
+            cnt = cv2.filter2D(gf, -1, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT)
+            inner = cv2.filter2D(imgw * gf[..., None], -1, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT)
+            inner /= np.maximum(cnt, np.float32(1.0))[..., None]
+            n = cv2.sepFilter2D(inner * ring[..., None], -1, g, g)[ys, xs] / np.maximum(den, 1e-6)[:, None]
+            e = n - b
+            # a rim darker than the background (shaded below it) is exempt: beyond a bright
+            # inner neighbour it carries a negative share of its difference
+            darker = rc < -min_distance * scale * np.sqrt(cc)
+            ok &= ((d * e).sum(-1) >= step * (e * e).sum(-1)) | darker
         if shadow_ratio is not None:
             # a darkening of the background that keeps its chromaticity is a shadow
             d_shadow = _shadow_line_distance(f, b, bb, shadow_ratio)
