@@ -1200,3 +1200,30 @@ def test_a_part_that_has_lost_its_link_does_not_measure_its_joint():
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="joint_lost_fit"):
             TrackerOptions(joint_lost_fit=bad)
+
+
+@pytest.mark.parametrize("grace, expect", [(0, [True, False, False, False]), (2, [True, True, True, False]), (5, [True, True, True, True])])
+def test_misfit_after_occlusion_keeps_the_monitor_in_occluded_mode(grace, expect):
+    """For ``misfit_after_occlusion`` frames after the last frame known to be occluded the
+    monitor runs as in an occluded frame (no misfit for criterion 2, no whole-part kink
+    search); from then on as in a clear one. Frames before any occlusion are clear."""
+    a = torch.linspace(0.0, 2.0 * math.pi, 240, dtype=torch.float64)[:-1]
+    pts = torch.stack([8.0 * torch.cos(a) + 100.0, 60.0 * torch.sin(a) + 80.0], -1)
+    tr = ArticulatedTracker(options=TrackerOptions(misfit_after_occlusion=grace))
+    seen = []
+    monitor = tr._monitor
+
+    def spy(*args, occluded=False, **kw):
+        seen.append(occluded)
+        return monitor(*args, occluded=occluded, **kw)
+
+    tr._monitor = spy
+    tr.step(pts, occluded=False)
+    tr.step(pts, occluded=True)
+    for _ in range(3):
+        tr.step(pts, occluded=False)
+    assert seen[0] is False
+    assert seen[1:] == expect
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="misfit_after_occlusion"):
+            TrackerOptions(misfit_after_occlusion=bad)

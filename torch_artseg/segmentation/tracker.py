@@ -275,6 +275,14 @@ class TrackerOptions:
     unexplained for 5 frames before it reached 0.2; with 0.1 it is re-acquired 5 frames
     earlier, its labels on the occluded frames 0.87 -> 0.92. No clear synthetic sequence
     re-acquires either way; on the second renderer 3 of 48 do with 0.1.)
+    misfit_after_occlusion: for this many frames after the last frame known to be
+    occluded, the monitor treats a part's misfit as in an occluded frame: it neither
+    stands for criterion 2 nor opens the whole part to the kink search (default 5; 0: from
+    the first clear frame on, the rule before session 36). A part coming out from behind an
+    occluder misfits until its fit has found its link again, and a kink anywhere along it
+    is then no joint (held-out soft_shadow_jpeg_3_s44 under the second renderer's `late`
+    occluder: a link misfitting at 3.0 px against 0.6, 3 frames after the occluder, split
+    at a kink of its whole length into 4 parts; with 5, 3 parts).
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -333,8 +341,12 @@ class TrackerOptions:
     velocity_damping: float = 0.7
     reacquire_fraction: float | None = 0.1
     reacquire_frames: int = 2
+    misfit_after_occlusion: int = 5
 
     def __post_init__(self) -> None:
+        v = self.misfit_after_occlusion
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"misfit_after_occlusion: expected an integer >= 0, got {v!r}")
         if isinstance(self.kink_frames, bool) or not isinstance(self.kink_frames, int) or self.kink_frames < 1:
             raise ValueError(f"kink_frames: expected an integer >= 1, got {self.kink_frames!r}")
         v = self.bend_check_iterations
@@ -621,6 +633,7 @@ class ArticulatedTracker:
         self._next_part = 1
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
+        self._since_occluded: int | None = None  # frames since the last one known to be occluded
         self._border: Tensor | None = None  # this step's data on the image border (see step)
         self.frame = -1
 
@@ -944,7 +957,10 @@ class ArticulatedTracker:
         # re-acquisition runs in occluded frames too: what the occluder leaves of a link is
         # often all there is to turn its part back onto before the occluder has passed
         moved = match is not None and self._reacquire(points, weights, match)
-        split = self._monitor(points, model, weights, t, match, occluded=bool(occluded)) \
+        self._since_occluded = 0 if occluded else (None if self._since_occluded is None else self._since_occluded + 1)
+        # just after an occluder has gone, a part's misfit is still the occlusion's
+        recent = self._since_occluded is not None and self._since_occluded <= self.options.misfit_after_occlusion
+        split = self._monitor(points, model, weights, t, match, occluded=bool(occluded) or recent) \
             if allow_split and not moved else None
         if split is not None or moved:
             init = cat_params([p.params for p in self.parts])
