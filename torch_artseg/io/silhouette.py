@@ -1082,6 +1082,15 @@ _CROSS = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
 _NEIGHBOURS = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.float32)
 
 
+def _neighbour_mean(img: np.ndarray, inside: np.ndarray, count: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """``(h, w, C)``: each pixel's mean colour of ``img (h, w, C)`` over its neighbours (the
+    ``kernel``'s, e.g. :data:`_CROSS`) in ``inside (h, w)`` float 0/1; ``count (h, w)`` their
+    number (``inside`` filtered by ``kernel``); 0 where there are none."""
+    total = cv2.filter2D(img * inside[..., None], -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    total /= np.maximum(count, np.float32(1.0))[..., None]
+    return total
+
+
 def _grow_dark_rim_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: np.ndarray, *,
                        coverage: float, min_distance: float, shadow_ratio: float | None,
                        deep_ratio: float | None, rings: int = 3, sigma: float = 1.0) -> np.ndarray:
@@ -1110,8 +1119,7 @@ def _grow_dark_rim_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise:
         ys, xs = np.nonzero(ring)
         if len(ys) == 0:
             break
-        inner = cv2.filter2D(imgw * gf[..., None], -1, _CROSS, borderType=cv2.BORDER_CONSTANT)
-        inner /= np.maximum(cnt, np.float32(1.0))[..., None]
+        inner = _neighbour_mean(imgw, gf, cnt, _CROSS)
         den = np.maximum(cv2.sepFilter2D(ring, -1, g, g)[ys, xs], 1e-6)
         scale = np.sqrt(np.maximum(cv2.sepFilter2D(ring, -1, g2, g2)[ys, xs], 1e-12)) / den
         f = cv2.sepFilter2D(imgw * ring[..., None], -1, g, g)[ys, xs] / den[:, None]
@@ -1201,8 +1209,7 @@ def _grow_shaded_box(mask: np.ndarray, img: np.ndarray, bg: np.ndarray, noise: n
         if step is not None:
             gf = grown.astype(np.float32)
             cnt = cv2.filter2D(gf, -1, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT)
-            inner = cv2.filter2D(imgw * gf[..., None], -1, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT)
-            inner /= np.maximum(cnt, np.float32(1.0))[..., None]
+            inner = _neighbour_mean(imgw, gf, cnt, _NEIGHBOURS)
             n = cv2.sepFilter2D(inner * ring[..., None], -1, g, g)[ys, xs] / np.maximum(den, 1e-6)[:, None]
             e = n - b
             # a rim darker than the background (shaded below it) is exempt: beyond a bright
