@@ -11,7 +11,7 @@ from torch_artseg.data.synthetic import _ramp
 from torch_artseg.io import Segmenter, extract_contour
 from torch_artseg.geometry.rotations import angle_to_matrix
 from torch_artseg.segmentation.criteria import SplitThresholds
-from torch_artseg.segmentation.tracker import ArticulatedTracker, TrackerOptions, _rotation_spread
+from torch_artseg.segmentation.tracker import ArticulatedTracker, Part, TrackerOptions, _rotation_spread
 from torch_artseg.tracking import GaussianState
 
 
@@ -1227,3 +1227,105 @@ def test_misfit_after_occlusion_keeps_the_monitor_in_occluded_mode(grace, expect
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="misfit_after_occlusion"):
             TrackerOptions(misfit_after_occlusion=bad)
+
+
+@pytest.mark.parametrize("lost", [0.5, None])
+def test_a_lost_lone_part_starts_again_from_the_contour(lost):
+    """A lone part whose data all lie many half-widths away for ``lost_frames`` clear
+    frames (here the object jumps 60 px aside) starts again from the contour's moments and
+    fits it; with ``lost_fraction=None`` it stays where it was, off the object."""
+    bar = _bar_contour(torch.float64)
+    tr = ArticulatedTracker(options=TrackerOptions(lost_fraction=lost, lost_frames=3))
+    for _ in range(5):
+        tr.step(bar + torch.tensor([100.0, 100.0], dtype=torch.float64))
+    moved = bar + torch.tensor([160.0, 100.0], dtype=torch.float64)
+    rms = []
+    for _ in range(12):
+        st = tr.step(moved)
+        rms.append(float(st.rms[0]))
+    assert len(tr.parts) == 1
+    c = tr.parts[0].params.pose.translation[0]
+    if lost is None:
+        assert tr.restarts == 0
+        assert min(rms[4:]) > 8.0  # beyond its half-width once it stops coasting (max_coast)
+    else:
+        assert tr.restarts == 1
+        assert rms[-1] < 1.0
+        assert float((c - torch.tensor([160.0, 100.0], dtype=torch.float64)).norm()) < 1.0
+
+
+def test_lost_options_are_checked():
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="lost_fraction"):
+            TrackerOptions(lost_fraction=bad)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="lost_frames"):
+            TrackerOptions(lost_frames=bad)
+
+
+def _chain_of_three(dx):
+    """A tracker holding three straight parts (half-width 10, half-length 40) along y,
+    centres at y = 0, 80, 160, joined end to end; the middle one moved ``dx`` aside."""
+    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
+    from torch_artseg.segmentation.tracker import Joint
+    d = torch.float64
+    one = torch.ones(1, dtype=d)
+
+    def params(x, y):
+        return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.zeros(1, dtype=d)),
+                          Shape(one * 10.0, one, one * 4.0, None, one),
+                          GlobalDeformation(0 * one, 0 * one, -one, one), None)
+
+    tr = ArticulatedTracker(options=TrackerOptions(off_object_frames=3))
+    tr.parts = [Part(1, None, 0, params(0.0, 0.0)), Part(2, None, 0, params(dx, 80.0)),
+                Part(3, None, 0, params(0.0, 160.0))]
+    end = (torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))
+    tr.joints = [Joint(1, 1, 2, 0, *end), Joint(2, 2, 3, 0, *end)]
+    outline = torch.tensor([[-10.0, -40.0], [10.0, -40.0], [10.0, 200.0], [-10.0, 200.0]], dtype=d)
+    t = torch.linspace(0.0, 1.0, 50, dtype=d)[:-1, None]
+    outline = torch.cat([a + t * (b - a) for a, b in zip(outline, outline.roll(-1, 0))])  # (196, 2)
+    return tr, outline
+
+
+def test_a_middle_part_off_the_object_is_put_back_between_its_joints():
+    """A middle part whose axis lies outside the outline for ``off_object_frames`` clear
+    frames (an occluded frame neither counts nor breaks the count) is put back, straight,
+    between its neighbours' copies of its joints; a part on the object is left alone."""
+    tr, outline = _chain_of_three(30.0)
+    assert not tr._replace_off_object(outline)
+    assert not tr._replace_off_object(outline, occluded=True)
+    assert not tr._replace_off_object(outline)
+    assert tr._replace_off_object(outline)
+    assert tr.replaced == 1
+    p = tr.parts[1].params
+    torch.testing.assert_close(p.pose.translation, torch.tensor([[0.0, 80.0]], dtype=torch.float64))
+    assert abs(math.remainder(float(p.pose.rotation[0]), 2 * math.pi)) < 1e-9
+    assert tr.parts[1].pose_filter is None and tr.parts[1].off_object == 0
+    for j in tr.joints:
+        torch.testing.assert_close(tr._joint_point(j, j.a), tr._joint_point(j, j.b))
+    tr, outline = _chain_of_three(4.0)  # beside its place but on the object: left alone
+    for _ in range(5):
+        assert not tr._replace_off_object(outline)
+    tr, outline = _chain_of_three(30.0)
+    tr.options = TrackerOptions(off_object_frames=None)
+    for _ in range(5):
+        assert not tr._replace_off_object(outline)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="off_object_frames"):
+            TrackerOptions(off_object_frames=bad)
+
+
+def test_inside_polygon_matches_opencv():
+    import cv2
+    from torch_artseg.segmentation.tracker import _inside_polygon
+    g = torch.Generator().manual_seed(0)
+    a = torch.linspace(0.0, 2.0 * math.pi, 80, dtype=torch.float64)[:-1]
+    r = 40.0 + 15.0 * torch.cos(5.0 * a)  # a star
+    poly = torch.stack([100.0 + r * torch.cos(a), 80.0 + r * torch.sin(a)], -1)
+    q = torch.rand(500, 2, generator=g, dtype=torch.float64) * 120.0 + torch.tensor([40.0, 20.0], dtype=torch.float64)
+    got = _inside_polygon(q, poly)
+    c = poly.numpy().astype(np.float32).reshape(-1, 1, 2)
+    ref = torch.tensor([cv2.pointPolygonTest(c, (float(x), float(y)), True) for x, y in q])
+    away = ref.abs() > 1e-6
+    assert bool((got[away] == (ref[away] > 0)).all())
+    assert 50 < int(got.sum()) < 450

@@ -283,6 +283,27 @@ class TrackerOptions:
     is then no joint (held-out soft_shadow_jpeg_3_s44 under the second renderer's `late`
     occluder: a link misfitting at 3.0 px against 0.6, 3 frames after the occluder, split
     at a kink of its whole length into 4 parts; with 5, 3 parts).
+    lost_fraction / lost_frames: a lone part (the object not yet split) is lost when, in
+    a frame not known to be occluded, at least this fraction of the contour (default 0.5)
+    lies farther than a half-width from its outline for this many frames in a row
+    (default 3); it then starts again from the contour's moments, as in the first frame,
+    and its pose filter restarts (its error history is kept: criterion 1 still compares
+    its fit with the baseline of its first frames). None: never. A chain that bends into
+    a Z behind an occluder leaves the one straight model it had over the Z's middle
+    link, and the model's weak pull from data many half-widths away does not bring it
+    back: the second renderer's colour_specular_3_s40 under its `mid` occluder drifted
+    off the object after the occluder had gone (1 part of 3, rms 5 -> 43 px over the last
+    20 frames). Re-acquisition (``reacquire_fraction``) needs a joint to turn about.
+    off_object_frames: a part between two joints whose axis (its middle 80 %) lies
+    mostly outside the object's outline for this many frames in a row, none known to be
+    occluded, is put back between its neighbours' copies of its two joints, straight,
+    its shape kept and its pose filter restarted (default 3; None: never). Behind an
+    occluder a middle link can settle a width beside its link, one side of its outline
+    on the link's far edge, and fit that edge well: nothing else tells it is off the
+    object (the second renderer's held-out soft_shadow_jpeg_3_s44 under its `late`
+    occluder: its middle link beside the link for the last 12 frames, joints 4.9 and
+    15.6 px off). Outline points on the image border (``step(border=)``) do not count
+    the axis out: a link may run out of the picture.
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -342,8 +363,20 @@ class TrackerOptions:
     reacquire_fraction: float | None = 0.1
     reacquire_frames: int = 2
     misfit_after_occlusion: int = 5
+    lost_fraction: float | None = 0.5
+    lost_frames: int = 3
+    off_object_frames: int | None = 3
 
     def __post_init__(self) -> None:
+        v = self.lost_fraction
+        if v is not None and not (_finite_number(v) and 0 < v <= 1):
+            raise ValueError(f"lost_fraction: expected None or a number in (0, 1], got {v!r}")
+        v = self.off_object_frames
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"off_object_frames: expected None or an integer >= 1, got {v!r}")
+        v = self.lost_frames
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"lost_frames: expected an integer >= 1, got {v!r}")
         v = self.misfit_after_occlusion
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ValueError(f"misfit_after_occlusion: expected an integer >= 0, got {v!r}")
@@ -402,6 +435,7 @@ class Part:
     coasting: bool = False
     coast_frames: int = 0
     section_held: bool = False  # its cross-section no longer adapts (see TrackerOptions.section_guard)
+    off_object: int = 0  # consecutive clear frames with its axis mostly outside the outline
     # its parent's baseline at the split (TrackerOptions.inherit_baseline); None: its own only
     inherited_baseline: float | None = None
 
@@ -560,6 +594,17 @@ def _frames_of(params: PartParams, sides) -> dict[int, tuple[Tensor, Tensor]]:
     return {side: (Re[k], ce[k]) for k, side in enumerate(sides)}
 
 
+def _inside_polygon(q: Tensor, poly: Tensor) -> Tensor:
+    """``(M,)`` bool: whether each point of ``q (M, 2)`` lies inside the closed polygon
+    ``poly (N, 2)`` (even-odd rule: the number of its edges that a ray in +x crosses)."""
+    a, b = poly, torch.roll(poly, -1, 0)
+    x, y = q[:, 0:1], q[:, 1:2]
+    spans = (a[:, 1] > y) != (b[:, 1] > y)  # (M, N)
+    dy = b[:, 1] - a[:, 1]
+    xc = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / torch.where(dy == 0, torch.ones_like(dy), dy)
+    return ((spans & (x < xc)).sum(-1) % 2) == 1
+
+
 def _relative_turn(R0: Tensor, R1: Tensor) -> Tensor:
     """``(T,)`` the relative rotation ``R0^T R1`` (``(T, 2, 2)`` each) of each frame minus
     the first frame's, wrapped to ``(-pi, pi]`` (radians)."""
@@ -634,6 +679,9 @@ class ArticulatedTracker:
         self._next_joint = 1
         self._unexplained = 0  # consecutive frames with contour that no part explains
         self._since_occluded: int | None = None  # frames since the last one known to be occluded
+        self._lost = 0  # consecutive clear frames in which a lone part left most of the contour
+        self.restarts = 0  # times a lost lone part started again (TrackerOptions.lost_fraction)
+        self.replaced = 0  # times a middle part off the object was put back (off_object_frames)
         self._border: Tensor | None = None  # this step's data on the image border (see step)
         self.frame = -1
 
@@ -956,7 +1004,9 @@ class ArticulatedTracker:
         match = self._outline_match(points, model) if allow_split or not occluded else None
         # re-acquisition runs in occluded frames too: what the occluder leaves of a link is
         # often all there is to turn its part back onto before the occluder has passed
-        moved = match is not None and self._reacquire(points, weights, match)
+        moved = match is not None and (self._reacquire(points, weights, match)
+                                       or self._restart_lost(points, match, occluded=bool(occluded))
+                                       or self._replace_off_object(points, occluded=bool(occluded)))
         self._since_occluded = 0 if occluded else (None if self._since_occluded is None else self._since_occluded + 1)
         # just after an occluder has gone, a part's misfit is still the occlusion's
         recent = self._since_occluded is not None and self._since_occluded <= self.options.misfit_after_occlusion
@@ -1051,6 +1101,77 @@ class ArticulatedTracker:
         lost.pose_filter, lost.prev, lost.coasting = None, None, False
         self._unexplained = 0
         return True
+
+    def _restart_lost(self, points: Tensor, match, *, occluded: bool = False) -> bool:
+        """Start a lost lone part again from the contour's moments
+        (``TrackerOptions.lost_fraction``); returns whether it was (the frame is then
+        fitted again, as a first frame is)."""
+        o = self.options
+        if o.lost_fraction is None or len(self.parts) != 1:
+            self._lost = 0
+            return False
+        if occluded:
+            return False  # an occluded frame neither counts nor breaks the count
+        part = self.parts[0]
+        d = match[1].sq_dist[0].sqrt()
+        far = float((d > part.params.half_width()[0]).to(d.dtype).mean())
+        self._lost = self._lost + 1 if far >= o.lost_fraction else 0
+        if self._lost < o.lost_frames:
+            return False
+        part.params = init_from_moments(points.unsqueeze(0))
+        part.prev, part.pose_filter, part.coasting, part.coast_frames = None, None, False, 0
+        part.theta_history, part.kinks = [], []  # its bend and kinks so far were the lost fit's
+        self._lost = 0
+        self.restarts += 1
+        return True
+
+    def _replace_off_object(self, points: Tensor, *, occluded: bool = False) -> bool:
+        """Put a middle part whose axis has left the object back between its joints
+        (``TrackerOptions.off_object_frames``); returns whether one was moved."""
+        o = self.options
+        if o.off_object_frames is None or len(self.parts) < 3 or occluded:
+            return False
+        axes = []
+        for part in self.parts:
+            p = part.params
+            hl = p.half_length()
+            ys = torch.linspace(-0.8, 0.8, 9, dtype=hl.dtype, device=hl.device) * hl[0]
+            axis = torch.stack([torch.zeros_like(ys), ys], -1).unsqueeze(0)
+            g = p.deformation
+            R, c = _frame_of(p)
+            axes.append(c[0] + piecewise_bend(axis, g.b0, g.b1, g.b2)[0] @ R[0].T)
+        q = torch.cat(axes)  # (9 K, 2)
+        inside = _inside_polygon(q, points)
+        if self._border is not None:
+            # a sample whose nearest outline point is on the image border may lie beyond it
+            near = torch.cdist(q, points).argmin(-1)
+            inside = inside | self._border[near]
+        inside = inside.reshape(len(self.parts), -1).to(points.dtype).mean(-1)
+        moved = False
+        for k, part in enumerate(self.parts):
+            part.off_object = part.off_object + 1 if float(inside[k]) < 0.5 else 0
+            if moved or part.off_object < o.off_object_frames:
+                continue
+            seen = self._seen_joints(part.id)
+            ends = {j.side_of(part.id): self._joint_point(j, other) for j, other in seen}
+            if set(ends) != {-1, 1}:
+                continue
+            u = ends[1] - ends[-1]
+            if float(u.norm()) < float(part.params.half_width()[0]):
+                continue
+            u = u / u.norm()
+            p = part.params
+            straight = p._replace(pose=p.pose._replace(rotation=torch.atan2(-u[0], u[1]).reshape(1)),
+                                  deformation=p.deformation._replace(b0=torch.zeros_like(p.deformation.b0)))
+            part.params = straight
+            own = torch.stack([self._joint_point(j, part.id) for j, _ in seen]).mean(0)
+            target = torch.stack([self._joint_point(j, other) for j, other in seen]).mean(0)
+            part.params = straight._replace(pose=straight.pose._replace(
+                translation=straight.pose.translation + (target - own)))
+            part.pose_filter, part.prev, part.coasting, part.off_object = None, None, False, 0
+            self.replaced += 1
+            moved = True
+        return moved
 
     # ------------------------------------------------------------------ prediction, gating
     def _pose_noise(self, p: PartParams) -> tuple[Tensor, Tensor]:
