@@ -1280,7 +1280,7 @@ def _chain_of_three(dx):
     tr.parts = [Part(1, None, 0, params(0.0, 0.0)), Part(2, None, 0, params(dx, 80.0)),
                 Part(3, None, 0, params(0.0, 160.0))]
     end = (torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))
-    tr.joints = [Joint(1, 1, 2, 0, *end), Joint(2, 2, 3, 0, *end)]
+    tr.joints = [Joint(1, 1, 2, 0, *end, established_frame=0), Joint(2, 2, 3, 0, *end, established_frame=0)]
     outline = torch.tensor([[-10.0, -40.0], [10.0, -40.0], [10.0, 200.0], [-10.0, 200.0]], dtype=d)
     t = torch.linspace(0.0, 1.0, 50, dtype=d)[:-1, None]
     outline = torch.cat([a + t * (b - a) for a, b in zip(outline, outline.roll(-1, 0))])  # (196, 2)
@@ -1290,7 +1290,8 @@ def _chain_of_three(dx):
 def test_a_middle_part_off_the_object_is_put_back_between_its_joints():
     """A middle part whose axis lies outside the outline for ``off_object_frames`` clear
     frames (an occluded frame neither counts nor breaks the count) is put back, straight,
-    between its neighbours' copies of its joints; a part on the object is left alone."""
+    between its neighbours' copies of its two established joints; a part on the object,
+    or one of whose joints is not established, is left alone."""
     tr, outline = _chain_of_three(30.0)
     assert not tr._replace_off_object(outline)
     assert not tr._replace_off_object(outline, occluded=True)
@@ -1304,6 +1305,10 @@ def test_a_middle_part_off_the_object_is_put_back_between_its_joints():
     for j in tr.joints:
         torch.testing.assert_close(tr._joint_point(j, j.a), tr._joint_point(j, j.b))
     tr, outline = _chain_of_three(4.0)  # beside its place but on the object: left alone
+    for _ in range(5):
+        assert not tr._replace_off_object(outline)
+    tr, outline = _chain_of_three(30.0)
+    tr.joints[1].established_frame = None  # a joint not yet established: no place to put it back
     for _ in range(5):
         assert not tr._replace_off_object(outline)
     tr, outline = _chain_of_three(30.0)

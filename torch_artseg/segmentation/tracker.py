@@ -294,16 +294,19 @@ class TrackerOptions:
     back: the second renderer's colour_specular_3_s40 under its `mid` occluder drifted
     off the object after the occluder had gone (1 part of 3, rms 5 -> 43 px over the last
     20 frames). Re-acquisition (``reacquire_fraction``) needs a joint to turn about.
-    off_object_frames: a part between two joints whose axis (its middle 80 %) lies
-    mostly outside the object's outline for this many frames in a row, none known to be
-    occluded, is put back between its neighbours' copies of its two joints, straight,
-    its shape kept and its pose filter restarted (default 3; None: never). Behind an
-    occluder a middle link can settle a width beside its link, one side of its outline
-    on the link's far edge, and fit that edge well: nothing else tells it is off the
-    object (the second renderer's held-out soft_shadow_jpeg_3_s44 under its `late`
+    off_object_frames: a part between two established joints whose axis (its middle
+    80 %) lies mostly outside the object's outline for this many frames in a row, none
+    known to be occluded, is put back between its neighbours' copies of those joints,
+    straight, its shape kept and its pose filter restarted (default 3; None: never).
+    Behind an occluder a middle link can settle a width beside its link, one side of its
+    outline on the link's far edge, and fit that edge well: nothing else tells it is off
+    the object (the second renderer's held-out soft_shadow_jpeg_3_s44 under its `late`
     occluder: its middle link beside the link for the last 12 frames, joints 4.9 and
-    15.6 px off). Outline points on the image border (``step(border=)``) do not count
-    the axis out: a link may run out of the picture.
+    15.6 px off; 2.9 and 1.7 with the rule). A joint not yet established is no place to
+    put it back (the motion family `bent`'s bent_3_s1_own, one of whose joints is never
+    found, was put back 7 times between the wrong places without that condition).
+    Outline points on the image border (``step(border=)``) do not count the axis out: a
+    link may run out of the picture.
     """
 
     thresholds: SplitThresholds = SplitThresholds()
@@ -1152,7 +1155,7 @@ class ArticulatedTracker:
             part.off_object = part.off_object + 1 if float(inside[k]) < 0.5 else 0
             if moved or part.off_object < o.off_object_frames:
                 continue
-            seen = self._seen_joints(part.id)
+            seen = [(j, other) for j, other in self._seen_joints(part.id) if j.established]
             ends = {j.side_of(part.id): self._joint_point(j, other) for j, other in seen}
             if set(ends) != {-1, 1}:
                 continue
