@@ -274,17 +274,21 @@ def test_near_gap_marks_the_points_next_to_a_gap():
         tr.step(ring, border=border.double())
 
 
-def test_a_coasting_part_stays_joined_to_its_seen_neighbour():
+def _straight_part(x, y):
+    """float64 parameters of a straight part along y centred at ``(x, y)``: half-width 10,
+    half-length 40, squareness 1."""
     from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
-    from torch_artseg.segmentation.tracker import Joint, Part
     d = torch.float64
     one = torch.ones(1, dtype=d)
+    return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.zeros(1, dtype=d)),
+                      Shape(one * 10.0, one, one * 4.0, None, one),
+                      GlobalDeformation(0 * one, 0 * one, -one, one), None)
 
-    def params(x, y):
-        return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.zeros(1, dtype=d)),
-                          Shape(one * 10.0, one, one * 4.0, None, one),
-                          GlobalDeformation(0 * one, 0 * one, -one, one), None)
 
+def test_a_coasting_part_stays_joined_to_its_seen_neighbour():
+    from torch_artseg.segmentation.tracker import Joint, Part
+    d = torch.float64
+    params = _straight_part
     tr = ArticulatedTracker()
     tr.parts = [Part(1, None, 0, params(0.0, 0.0)), Part(2, None, 0, params(3.0, 75.0))]  # part 2 drifted
     tr.joints = [Joint(1, 1, 2, 0, torch.tensor([0.0, 40.0], dtype=d), torch.tensor([0.0, -40.0], dtype=d))]
@@ -1266,16 +1270,9 @@ def test_lost_options_are_checked():
 def _chain_of_three(dx):
     """A tracker holding three straight parts (half-width 10, half-length 40) along y,
     centres at y = 0, 80, 160, joined end to end; the middle one moved ``dx`` aside."""
-    from torch_artseg.models.part import GlobalDeformation, PartParams, Pose, Shape
     from torch_artseg.segmentation.tracker import Joint
     d = torch.float64
-    one = torch.ones(1, dtype=d)
-
-    def params(x, y):
-        return PartParams(Pose(torch.tensor([[x, y]], dtype=d), torch.zeros(1, dtype=d)),
-                          Shape(one * 10.0, one, one * 4.0, None, one),
-                          GlobalDeformation(0 * one, 0 * one, -one, one), None)
-
+    params = _straight_part
     tr = ArticulatedTracker(options=TrackerOptions(off_object_frames=3))
     tr.parts = [Part(1, None, 0, params(0.0, 0.0)), Part(2, None, 0, params(dx, 80.0)),
                 Part(3, None, 0, params(0.0, 160.0))]
