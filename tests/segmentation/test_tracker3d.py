@@ -429,9 +429,15 @@ def test_a_kink_at_a_known_joint_does_not_split_again():
         tr.step(torch.from_numpy(seq.points[t]))
     assert len(tr.parts) == 3 and len(tr.splits) == 2
     # the splits come at the two true joints: each joint (established or still at its
-    # split's kink) within a radius of one
+    # split's kink) within a radius of a different one. (Their frames are not fixed: the
+    # second split came at frame 19 or, with MKL's numerical path pinned by
+    # MKL_CBWR=COMPATIBLE, at 17, both at the true joint: a borderline kink whose frame
+    # moves with the last bits of the floating-point sums.)
     hw = float(seq.radii.max())
-    assert [s.frame for s in tr.splits] == [14, 19]
+    assert 12 <= tr.splits[0].frame < tr.splits[1].frame <= 20
+    nearest = []
     for j in tr.joints:
-        x = tr.joint_position(j).numpy()
-        assert np.linalg.norm(seq.joints[20] - x, axis=1).min() < hw
+        d = np.linalg.norm(seq.joints[20] - tr.joint_position(j).numpy(), axis=1)
+        assert d.min() < hw
+        nearest.append(int(d.argmin()))
+    assert sorted(nearest) == [0, 1]
