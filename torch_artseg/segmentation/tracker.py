@@ -56,6 +56,16 @@ from .joints import JointEstimate, crossing_update, link_point_noise, solve_join
 __all__ = ["TrackerOptions", "Part", "Joint", "SplitEvent", "FrameState", "ArticulatedTracker"]
 
 
+def _check_int_option(options: object, name: str, low: int, *, optional: bool = False) -> None:
+    """Raise ValueError unless option ``name`` of ``options`` is an int (not a bool) >= ``low``
+    (or None, when ``optional``)."""
+    v = getattr(options, name)
+    if optional and v is None:
+        return
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ValueError(f"{name}: expected {'None or ' if optional else ''}an integer >= {low}, got {v!r}")
+
+
 def _finite_number(v: object) -> bool:
     """Whether ``v`` is a finite int or float (not a bool): the options' numeric checks."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
@@ -374,24 +384,11 @@ class TrackerOptions:
         v = self.lost_fraction
         if v is not None and not (_finite_number(v) and 0 < v <= 1):
             raise ValueError(f"lost_fraction: expected None or a number in (0, 1], got {v!r}")
-        v = self.off_object_frames
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-            raise ValueError(f"off_object_frames: expected None or an integer >= 1, got {v!r}")
-        v = self.lost_frames
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"lost_frames: expected an integer >= 1, got {v!r}")
-        v = self.misfit_after_occlusion
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ValueError(f"misfit_after_occlusion: expected an integer >= 0, got {v!r}")
-        if isinstance(self.kink_frames, bool) or not isinstance(self.kink_frames, int) or self.kink_frames < 1:
-            raise ValueError(f"kink_frames: expected an integer >= 1, got {self.kink_frames!r}")
-        v = self.bend_check_iterations
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-            raise ValueError(f"bend_check_iterations: expected None or an integer >= 1, got {v!r}")
-        for name in ("shape_frames", "section_frames"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+        for name, low, optional in (("off_object_frames", 1, True), ("lost_frames", 1, False),
+                                    ("misfit_after_occlusion", 0, False), ("kink_frames", 1, False),
+                                    ("bend_check_iterations", 1, True), ("shape_frames", 0, False),
+                                    ("section_frames", 0, False), ("joint_still_frames", 3, True)):
+            _check_int_option(self, name, low, optional=optional)
         g = self.section_guard
         if g is not None and not (isinstance(g, (int, float)) and not isinstance(g, bool) and g > 1):
             raise ValueError(f"section_guard: expected None or a number > 1, got {g!r}")
@@ -409,9 +406,6 @@ class TrackerOptions:
         v = self.joint_clear_support
         if v is not None and not (_finite_number(v) and 0 < v <= 1):
             raise ValueError(f"joint_clear_support: expected None or a number in (0, 1], got {v!r}")
-        v = self.joint_still_frames
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 3):
-            raise ValueError(f"joint_still_frames: expected None or an integer >= 3, got {v!r}")
         for name in ("joint_still_rotation", "joint_still_noise"):
             v = getattr(self, name)
             if not (_finite_number(v) and v > 0):
@@ -595,6 +589,15 @@ def _frames_of(params: PartParams, sides) -> dict[int, tuple[Tensor, Tensor]]:
     Re = R @ M
     ce = c + (R @ off.unsqueeze(-1)).squeeze(-1)
     return {side: (Re[k], ce[k]) for k, side in enumerate(sides)}
+
+
+def _centreline(params: PartParams, ys: Tensor) -> Tensor:
+    """``(B, n, 2)`` world points of the parts' bent centrelines at model ``y = ys (B, n)``."""
+    axis = torch.stack([torch.zeros_like(ys), ys], -1)
+    g = params.deformation
+    bent = piecewise_bend(axis, g.b0, g.b1, g.b2)
+    R, c = _frame_of(params)
+    return c.unsqueeze(1) + (bent.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)
 
 
 def _inside_polygon(q: Tensor, poly: Tensor) -> Tensor:
@@ -1055,6 +1058,13 @@ class ArticulatedTracker:
             corr = closest_points(points.unsqueeze(0).expand(len(self.parts), -1, -1), sm.points, search="vertex")
         return sm, corr
 
+    def _far_from_outlines(self, match) -> tuple[Tensor, Tensor]:
+        """``(N,)`` bool: the data farther than a half-width from every part's outline (of
+        :meth:`_outline_match`), and the parts' half-widths ``(K,)``."""
+        d = match[1].sq_dist.sqrt()
+        hw = torch.stack([p.params.half_width()[0] for p in self.parts])
+        return (d > hw.unsqueeze(-1)).all(0), hw
+
     def _reacquire(self, points: Tensor, weights: Tensor, match) -> bool:
         """Give a lost part back the contour that no part explains.
 
@@ -1069,10 +1079,8 @@ class ArticulatedTracker:
         if o.reacquire_fraction is None or len(self.parts) < 2:
             return False
         K = len(self.parts)
-        d = match[1].sq_dist.sqrt()
-        hw = torch.stack([p.params.half_width()[0] for p in self.parts])
-        far = (d > hw.unsqueeze(-1)).all(0)
-        self._unexplained = self._unexplained + 1 if float(far.to(d.dtype).mean()) >= o.reacquire_fraction else 0
+        far, hw = self._far_from_outlines(match)
+        self._unexplained = self._unexplained + 1 if float(far.to(hw.dtype).mean()) >= o.reacquire_fraction else 0
         if self._unexplained < o.reacquire_frames:
             return False
         ratios = []
@@ -1116,9 +1124,8 @@ class ArticulatedTracker:
         if occluded:
             return False  # an occluded frame neither counts nor breaks the count
         part = self.parts[0]
-        d = match[1].sq_dist[0].sqrt()
-        far = float((d > part.params.half_width()[0]).to(d.dtype).mean())
-        self._lost = self._lost + 1 if far >= o.lost_fraction else 0
+        far, hw = self._far_from_outlines(match)
+        self._lost = self._lost + 1 if float(far.to(hw.dtype).mean()) >= o.lost_fraction else 0
         if self._lost < o.lost_frames:
             return False
         part.params = init_from_moments(points.unsqueeze(0))
@@ -1134,16 +1141,10 @@ class ArticulatedTracker:
         o = self.options
         if o.off_object_frames is None or len(self.parts) < 3 or occluded:
             return False
-        axes = []
-        for part in self.parts:
-            p = part.params
-            hl = p.half_length()
-            ys = torch.linspace(-0.8, 0.8, 9, dtype=hl.dtype, device=hl.device) * hl[0]
-            axis = torch.stack([torch.zeros_like(ys), ys], -1).unsqueeze(0)
-            g = p.deformation
-            R, c = _frame_of(p)
-            axes.append(c[0] + piecewise_bend(axis, g.b0, g.b1, g.b2)[0] @ R[0].T)
-        q = torch.cat(axes)  # (9 K, 2)
+        params = cat_params([part.params for part in self.parts])
+        hl = params.half_length()
+        ys = torch.linspace(-0.8, 0.8, 9, dtype=hl.dtype, device=hl.device) * hl.unsqueeze(-1)
+        q = _centreline(params, ys).reshape(-1, 2)  # (9 K, 2)
         inside = _inside_polygon(q, points)
         if self._border is not None:
             # a sample whose nearest outline point is on the image border may lie beyond it
@@ -1486,11 +1487,8 @@ class ArticulatedTracker:
         L = p.half_length()
         hw = p.half_width()
         ys = torch.stack([-L[0], torch.as_tensor(kink_y, dtype=dtype, device=dev), L[0]])
-        axis = torch.stack([torch.zeros_like(ys), ys], -1).unsqueeze(0)  # (1, 3, 2) centreline samples
-        g = p.deformation
-        bent = piecewise_bend(axis, g.b0, g.b1, g.b2)
+        world = _centreline(p, ys.unsqueeze(0))  # (1, 3, 2)
         R, c = _frame_of(p)
-        world = c.unsqueeze(1) + (bent.unsqueeze(-2) * R.unsqueeze(-3)).sum(-1)  # (1, 3, 2)
         end_a, knot, end_b = world[0, 0], world[0, 1], world[0, 2]
         ov = o.overlap * hw[0]
         children = []
