@@ -104,6 +104,11 @@ SPACING_RANGE = (1.0, 3.0)
 #: model's spread and to the object's area, with hysteresis); while the test is on, the
 #: foreign pixels are cut out of the silhouette and the tracker is told the frame is
 #: occluded (no split, no joint evidence).
+#: A foreign blob that lies within the last frame's part outlines grown by this many of
+#: each part's half-widths (its motion since) and whose colour is the object's own lit by a
+#: highlight is no occluder (:meth:`torch_artseg.io.appearance.ColourModel.foreign`'s
+#: ``expected``): a link turning its side to the light.
+EXPECTED_MARGIN = 0.5
 
 #: Pieces of the object that an occluder cuts off the largest are data too if their area is
 #: at least this fraction of the largest piece's.
@@ -546,6 +551,7 @@ def run_sequence(
     occlusion, merged = OcclusionDetector(), False
     start = time.perf_counter()
     state: FrameState | None = None
+    caps: list = []  # the last frame's part capsules
     n_done = 0
     used_spacing: float | None = spacing
 
@@ -603,7 +609,10 @@ def run_sequence(
                     # an occluder in front of the object joins the silhouette: while pixels
                     # of a colour foreign to the object's (learnt so far) are found in it, cut
                     # them out, fit the largest remaining piece and label all visible pieces
-                    occ = occlusion.step(frame, mask, background=background)
+                    # the parts' outlines in the last frame: a foreign blob inside them whose
+                    # colour is the object's lit by a highlight is the object's own
+                    expected = None if not caps else label_pixels(mask, caps, margin=EXPECTED_MARGIN) > 0
+                    occ = occlusion.step(frame, mask, background=background, expected=expected)
                     mask, visible, merged = occ.mask, occ.visible, occ.occluded
                 # 2. contour (drawn by the reader already when the silhouette is unchanged)
                 if outline is None or not (mask is raw or np.array_equal(mask, raw)):

@@ -55,3 +55,31 @@ def test_edges_lie_on_the_true_outline(angle):
         assert abs(np.mean(edges) - r) < 0.2, (side, np.mean(edges))
     yy, xx = np.nonzero(labels[0])
     np.testing.assert_allclose([xx.mean(), yy.mean()], (a + b) / 2, atol=0.2)
+
+
+def test_a_highlight_turned_to_the_light_is_no_occluder(tmp_path, monkeypatch):
+    """colour_specular_3_s46: the tip link turns its side to the light after the second
+    split, and a clipped highlight runs along it that the colour model never learnt. It
+    lies inside the parts' outlines and has the object's highlight colours: no frame is
+    taken for occluded, and both joints are established where they are (until session 38
+    every frame from 34 on was occluded and no joint was ever established)."""
+    import torch_artseg.segmentation.tracker as tracker_mod
+
+    told = []
+    step = tracker_mod.ArticulatedTracker.step
+
+    def spy(self, points, **kw):
+        told.append(bool(kw.get("occluded")))
+        return step(self, points, **kw)
+
+    monkeypatch.setattr(tracker_mod.ArticulatedTracker, "step", spy)
+    si, s, n_links = list(other_renderer.STYLES).index("colour_specular"), 46, 3
+    seq = other_renderer.random_chain(n_links, seed=s + 10 * n_links)
+    frames, labels, _ = other_renderer.render(seq, np.random.default_rng(1000 * si + s),
+                                              other_renderer.STYLES["colour_specular"])
+    row, _ = other_renderer.run_frames("cs", seq, frames, tmp_path, labels)
+    assert not any(told), [t for t, o in enumerate(told) if o]
+    assert row["parts"] == 3 and row["joints_found"] == 2, row
+    errs = [float(e) for e in str(row["joint_err_median_px"]).split(";")]
+    assert max(errs) < 2.5, errs
+    assert row["label_acc_last_quarter"] > 0.95, row

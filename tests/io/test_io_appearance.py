@@ -239,13 +239,16 @@ def test_foreign_before_learning_and_shapes():
         cm.distance2(np.zeros((3, 3)))
     with pytest.raises(ValueError):
         cm.foreign(frame, np.ones((9, 12), bool))
+    with pytest.raises(ValueError, match="expected"):
+        cm.foreign(frame, mask, expected=np.ones((10, 11), bool))
     with pytest.raises(ValueError):
         cm.update(frame[..., 0], mask)
 
 
 @pytest.mark.parametrize("kw", [dict(threshold=0.0), dict(band=-1.0), dict(min_blob=1.0), dict(reach=-1.0),
                                 dict(min_pixels=2), dict(min_shade=1.0), dict(min_shade=-0.1), dict(cone=0.0),
-                                dict(cone_floor=-1.0)])
+                                dict(cone_floor=-1.0), dict(highlight=0.0), dict(min_body=0.0),
+                                dict(highlight_inside=0.0), dict(highlight_inside=1.5)])
 def test_colour_model_rejects_bad_options(kw):
     with pytest.raises(ValueError):
         ColourModel(**kw)
@@ -257,3 +260,70 @@ def test_detector_rejects_bad_options(kw):
         OcclusionDetector(**kw)
     with pytest.raises(TypeError):
         OcclusionDetector(colours="red")
+
+
+def test_highlight_distance_is_zero_on_the_objects_clipped_highlights():
+    rng = np.random.default_rng(7)
+    cm = ColourModel()
+    frame, obj, _, _ = _scene(rng, albedo=(0.2, 0.5, 0.8))
+    assert cm.update(frame, obj)
+    mu = cm.mean
+    lit = np.stack([np.minimum(a * mu + b, 1.0) for a, b in ((0.6, 0.0), (1.0, 0.2), (1.5, 0.4), (2.0, 0.9))])
+    assert np.allclose(cm.highlight_distance(lit), 0.0, atol=2e-3)
+    assert cm.highlight_distance(np.ones((1, 3)))[0] == 0.0  # blown out: every channel clipped
+    # a grey, another hue, the body colour in deep shade (a < min_body): off
+    off = cm.highlight_distance(np.stack([np.full(3, 0.5), np.array([0.8, 0.7, 0.1]), 0.2 * mu]))
+    assert (off > 12 / 255).all(), off * 255
+    # uint8 and float colours agree; shapes are checked
+    u8 = np.array([[40, 120, 250]], np.uint8)
+    assert np.allclose(cm.highlight_distance(u8), cm.highlight_distance(u8 / 255.0))
+    with pytest.raises(ValueError):
+        cm.highlight_distance(np.zeros((3, 2)))
+    with pytest.raises(RuntimeError):
+        ColourModel().highlight_distance(u8)
+
+
+def _highlight_run(expected_margin, *, occluder=None, occ_rgb=(0.2, 0.7, 0.3)):
+    """A blue object learnt without highlights, then lit so that a clipped highlight runs
+    along it; ``expected`` its outline grown by ``expected_margin`` px (None: not given)."""
+    rng = np.random.default_rng(8)
+    kw = dict(albedo=(0.2, 0.5, 0.8), light=(-0.1, -0.6))
+    det = OcclusionDetector()
+    for g in (0.99, 1.0, 1.01):
+        frame, obj, _, _ = _scene(rng, gain=g, **kw)
+        assert det.learn(frame, obj)
+    frame, obj, occ, back = _scene(rng, specular=1.2, occluder=occluder, occ_rgb=occ_rgb, **kw)
+    expected = None
+    if expected_margin is not None:
+        k = 2 * expected_margin + 1
+        expected = cv2.dilate(obj.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8),
+                  expected=expected)
+    return st, obj, occ
+
+
+def test_a_highlight_inside_the_objects_outline_is_no_occluder():
+    """A link turning its side to the light: a clipped highlight appears along it, off the
+    colour model learnt without it. Without the expected outline it is taken for an
+    occluder; inside the outline and of the object's highlight colours it is not."""
+    st, obj, _ = _highlight_run(None)
+    assert st.occluded and st.fraction > 0.01, st.fraction
+    st, obj, _ = _highlight_run(3)
+    assert not st.occluded and st.fraction == 0.0, st.fraction
+    assert (st.mask == obj).all()
+
+
+@pytest.mark.parametrize("occ_rgb", [(0.5, 0.5, 0.5), (0.55, 0.75, 1.0)])
+def test_an_occluder_is_found_with_the_highlight_test(occ_rgb):
+    """With the expected outline given: a grey occluder (on the highlights' white edge, but
+    not lit body colour) and a light blue one (the object's highlight colour, but reaching
+    beyond its outline) are still occluders."""
+    st, obj, occ = _highlight_run(3, occluder=(100, 80, 18, 16), occ_rgb=occ_rgb)
+    assert st.occluded
+    assert not (st.visible & occ).any()
+    # the highlight is neither cut out with the occluder nor grown over from it
+    assert (st.visible & obj & ~occ).sum() > 0.95 * (obj & ~occ).sum()
+    # without the outline the highlight joins the occluder, and the two cover so much of
+    # the silhouette that it is kept whole
+    st, obj, occ = _highlight_run(None, occluder=(100, 80, 18, 16), occ_rgb=occ_rgb)
+    assert (st.visible & occ).any() or (st.visible & obj & ~occ).sum() < 0.95 * (obj & ~occ).sum()

@@ -16,7 +16,13 @@ foreign although their colour is off the model:
   the threshold is the object's edge, not an occluder (without a background image the
   rim is not tested at all);
 - isolated pixels (noise, thin rims): the foreign pixels are opened by a 3x3 disc and
-  blobs smaller than ``min_blob`` of the object's area are dropped.
+  blobs smaller than ``min_blob`` of the object's area are dropped;
+- the object's own highlights, where the caller says where the object is expected
+  (``expected``: e.g. the parts' outlines in the last frame): a blob inside it whose
+  colours are the object's mean colour lit and brightened towards white, as a sensor
+  clips them (:meth:`ColourModel.highlight_distance`). A link that turns its side to
+  the light shows a highlight its colour model never learnt; without this rule it was
+  taken for an occluder for the rest of the sequence.
 
 A blob inside the object's connected component is in front of the object: it is grown
 over the rest of its own object (connected pixels nearer a shade of the blob's colour than
@@ -124,11 +130,24 @@ class ColourModel:
             next to the occluder were nearer it than the object's model: the occluded arm
             lost a 2-3 px band along the occluder (its labels on the occluded frames 0.93
             -> 0.96 with 0.2).
+        highlight: with ``expected`` given to :meth:`foreign`, a foreign blob of which at
+            least ``highlight_inside`` (default 0.9) of the pixels lie in ``expected`` and
+            within ``highlight`` times the model's noise (the square root of its
+            covariance's least eigenvalue; at least 3 grey levels) of the object's
+            highlight colours (:meth:`highlight_distance`) is the object's own highlight,
+            not foreign (default 3.0; None: no such rule). On a blue link of the second
+            renderer whose side turned to the light, the highlight's colours lay within
+            1.5 grey levels of them, a grey at 35 and other hues at 60 or more, with a
+            tolerance of 19.
+        min_body: the least multiple of the mean colour in a highlight's colour (default
+            0.5): a highlight lies on the lit side of a part, and a grey has no body colour.
+        highlight_inside: see ``highlight``.
     """
 
     def __init__(self, *, rate: float = 0.3, threshold: float = 50.0, min_pixels: int = 50,
                  band: float = 4.0, min_blob: float = 0.002, reach: float = 1.0,
-                 min_shade: float = 0.2, cone: float | None = 4.0, cone_floor: float = 10.0) -> None:
+                 min_shade: float = 0.2, cone: float | None = 4.0, cone_floor: float = 10.0,
+                 highlight: float | None = 3.0, min_body: float = 0.5, highlight_inside: float = 0.9) -> None:
         if not 0 < rate <= 1:
             raise ValueError(f"rate: expected in (0, 1], got {rate}")
         if not (np.isfinite(threshold) and threshold > 0):
@@ -152,6 +171,14 @@ class ColourModel:
             raise ValueError(f"cone_floor: expected a squared Mahalanobis distance >= 0, got {cone_floor}")
         self.cone = None if cone is None else float(cone)
         self.cone_floor = float(cone_floor)
+        if highlight is not None and not (np.isfinite(highlight) and highlight > 0):
+            raise ValueError(f"highlight: expected None or a factor > 0, got {highlight}")
+        if not (np.isfinite(min_body) and min_body > 0):
+            raise ValueError(f"min_body: expected a multiple of the mean colour > 0, got {min_body}")
+        if not 0 < highlight_inside <= 1:
+            raise ValueError(f"highlight_inside: expected a fraction in (0, 1], got {highlight_inside}")
+        self.highlight = None if highlight is None else float(highlight)
+        self.min_body, self.highlight_inside = float(min_body), float(highlight_inside)
         self.body: np.ndarray | None = None  # (3,) unit direction of the body colour
         self.cone_spread: float | None = None  # the object's own 90th-percentile distance to its cone
         self.mean: np.ndarray | None = None  # (3,)
@@ -241,6 +268,44 @@ class ColourModel:
                 best = np.where(inside, np.linalg.norm(c - proj, axis=1), best)
         return best
 
+    def highlight_distance(self, colours: np.ndarray) -> np.ndarray:
+        """Euclidean distance ``(N,)`` of ``colours (N, 3)`` (uint8, or float in [0, 1]) to
+        the object's own highlights as a sensor records them: ``min(1, a * mean + b)`` per
+        channel, ``mean`` the model's mean colour, ``a >= min_body`` (the body colour lit, as
+        where a highlight is), ``b >= 0`` a white illuminant's highlight. A channel at or
+        above the clipping level (0.97) only bounds the model from below there; a colour
+        with every channel clipped is at distance 0. Raises RuntimeError before the model
+        is learnt."""
+        self._require()
+        c = _as_unit(np.asarray(colours))
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"colours: expected shape (N, 3), got {c.shape}")
+        mu = np.maximum(self.mean, 1e-6)
+        clipped = c >= _CLIPPED  # (N, 3)
+        free = ~clipped
+        n_free = free.sum(1)
+
+        def r2_at(a):  # a (A, N): the squared residual (A, N) with the best b for each a
+            am = a[..., None] * mu  # (A, N, 3)
+            rest = c[None] - am  # what b must explain
+            # b: the free channels' mean of what is left, at least 0 and at least what
+            # the clipped channels need to reach the clipping level
+            need = np.where(clipped[None], _CLIPPED - am, -np.inf).max(-1)
+            mean_free = np.where(free[None], rest, 0.0).sum(-1) / np.maximum(n_free, 1)[None]
+            b = np.maximum(np.maximum(mean_free, need), 0.0)
+            return np.where(free[None], (rest - b[..., None]) ** 2, 0.0).sum(-1)
+
+        # a on a geometric grid from min_body to where every channel of a * mean clips,
+        # then on a finer one between the best value's neighbours
+        n = len(c)
+        lo = np.log(self.min_body)
+        hi = np.log(max(_CLIPPED / float(mu.min()), self.min_body * 1.01))
+        step = (hi - lo) / 31
+        grid = np.linspace(lo, hi, 32)[:, None] * np.ones((1, n))
+        best = grid[np.argmin(r2_at(np.exp(grid)), 0), np.arange(n)]
+        fine = np.clip(best[None] + np.linspace(-step, step, 33)[:, None], lo, hi)
+        return np.sqrt(r2_at(np.exp(fine)).min(0))
+
     # ------------------------------------------------------------------ tests
 
     def _require(self) -> None:
@@ -297,8 +362,28 @@ class ColourModel:
             best[ok] = np.minimum(best[ok], resid(vi[ok], ui[ok], ok))
         return np.maximum(best, 0.0)
 
+    def _highlights(self, frame: np.ndarray, lab: np.ndarray, blobs: np.ndarray,
+                    expected: np.ndarray) -> np.ndarray:
+        """``bool (len(blobs),)``: which foreign blobs (ids into the blob image ``lab
+        (H, W)``) are the object's own highlights: at least ``highlight_inside`` of their
+        pixels lie in ``expected`` and are within ``highlight`` times the model's least
+        standard deviation (its noise across the shading; at least 3 grey levels) of its
+        highlight colours (:meth:`highlight_distance`)."""
+        exp = np.asarray(expected).astype(bool)
+        # the model's noise across its shading: its covariance's least spread
+        noise = float(np.sqrt(max(float(np.linalg.eigvalsh(self.cov)[0]), 0.0)))
+        tol = max(self.highlight * noise, 3.0 / 255.0)
+        out = np.zeros(len(blobs), bool)
+        for i, k in enumerate(blobs):
+            by, bx = np.nonzero(lab == k)
+            if exp[by, bx].mean() < self.highlight_inside:
+                continue
+            near = self.highlight_distance(frame[by, bx]) <= tol
+            out[i] = near.mean() >= self.highlight_inside
+        return out
+
     def foreign(self, frame: np.ndarray, mask: np.ndarray, *,
-                background: np.ndarray | None = None) -> ForeignPixels:
+                background: np.ndarray | None = None, expected: np.ndarray | None = None) -> ForeignPixels:
         """The foreign-colour test of one frame.
 
         Args:
@@ -308,12 +393,18 @@ class ColourModel:
                 or float in [0, 1]; e.g. :attr:`~torch_artseg.io.Segmentation.background`).
                 With it, rim pixels that mix the object's and the background's colours are
                 not foreign; without it, the rim (``band`` px) is left out of the test.
+            expected: optional ``bool (H, W)``, where the object is expected (e.g. its
+                parts' outlines in the last frame, grown by their motion): a foreign blob
+                inside it of the object's highlight colours is not foreign (``highlight``),
+                and no other blob grows over it. Without it, no blob is a highlight.
 
         Returns:
             :class:`ForeignPixels` (nothing foreign before the model is learnt).
         """
         frame, mask = _check_frame_mask(frame, mask)
         h, w = mask.shape
+        if expected is not None and np.shape(expected) != (h, w):
+            raise ValueError(f"expected: expected shape {(h, w)} (the frame's H, W), got {np.shape(expected)}")
         none = ForeignPixels(np.zeros((h, w), bool), 0.0, 0, np.zeros((h, w), bool), 0.0)
         if self.mean is None or not mask.any():
             return none
@@ -374,6 +465,14 @@ class ColourModel:
         beside_area = float(sizes[big & (blob_comp != obj)].sum()) / area
         in_obj = (comp == obj).astype(np.uint8)
         keep = np.flatnonzero(big & (blob_comp == obj))
+        lit = None  # the object's own highlights, with their rims: neither cut nor grown over
+        if len(keep) and expected is not None and self.highlight is not None:
+            hl = self._highlights(frame, lab, keep, expected)
+            if hl.any():
+                lut = np.zeros(n_b, np.uint8)
+                lut[keep[hl]] = 1
+                lit = cv2.dilate(lut[lab], _DISC3).astype(bool)
+                keep = keep[~hl]
         if len(keep) == 0:
             return ForeignPixels(np.zeros((h, w), bool), 0.0, 0, separate, beside_area)
         lut = np.zeros(n_b, np.uint8)
@@ -398,6 +497,8 @@ class ColourModel:
         grow_set = cand.copy()
         grow_set[oy[nearer], ox[nearer]] = 1
         grow_set &= in_obj
+        if lit is not None:
+            grow_set[lit] = 0
         steps = max(int(np.ceil(self.band)), int(np.ceil(self.reach * np.sqrt(sizes[keep].max() / np.pi))), 1)
         region = blobs.copy()
         for _ in range(steps):
@@ -498,18 +599,20 @@ class OcclusionDetector:
         self.colours.reset()
 
     def step(self, frame: np.ndarray, mask: np.ndarray, *,
-             background: np.ndarray | None = None) -> OcclusionState:
+             background: np.ndarray | None = None, expected: np.ndarray | None = None) -> OcclusionState:
         """Test one frame and update the flag.
 
         Args:
             frame: ``(H, W, 3)`` RGB, uint8 (or float in [0, 1]).
             mask: ``bool (H, W)`` silhouette.
             background: optional ``(H, W, 3)`` background colour (see :meth:`ColourModel.foreign`).
+            expected: optional ``bool (H, W)`` where the object is expected (see
+                :meth:`ColourModel.foreign`).
 
         Returns:
             :class:`OcclusionState`.
         """
-        fp = self.colours.foreign(frame, mask, background=background)
+        fp = self.colours.foreign(frame, mask, background=background, expected=expected)
         if not self.occluded:
             self.occluded = fp.fraction >= self.on_fraction
             self._gone = 0
