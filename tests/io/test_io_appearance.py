@@ -327,3 +327,32 @@ def test_an_occluder_is_found_with_the_highlight_test(occ_rgb):
     # the silhouette that it is kept whole
     st, obj, occ = _highlight_run(None, occluder=(100, 80, 18, 16), occ_rgb=occ_rgb)
     assert (st.visible & occ).any() or (st.visible & obj & ~occ).sum() < 0.95 * (obj & ~occ).sum()
+
+
+def test_an_occluders_dark_side_is_cut_where_no_object_is_expected():
+    """A large teal occluder lit only along its top, next to a blue object: only that lit
+    patch is foreign, and its dark side is close to the object's colours. Its growth is
+    bounded by the patch's size; where the object is not expected it goes on over the
+    occluder's own shades as far as they are connected."""
+    kept = {}
+    for given in (False, True):
+        rng = np.random.default_rng(9)
+        kw = dict(albedo=(0.2, 0.5, 0.8))
+        det = OcclusionDetector()
+        for g in (0.99, 1.0, 1.01):
+            frame, obj, _, _ = _scene(rng, gain=g, **kw)
+            det.learn(frame, obj)
+        teal = np.array([0.1, 0.7, 0.7])
+        frame, obj, occ, back = _scene(rng, occluder=(100, 80, 26, 20), occ_rgb=teal, **kw)
+        yy = np.mgrid[0:H, 0:W][0]
+        shade = np.clip(1.0 - (yy - 62) / 12.0, 0.3, 1.0)  # lit near the object, dark below
+        f = frame.astype(np.float64) / 255
+        f[occ] = teal[None] * shade[occ][:, None] + rng.normal(0, 4 / 255, (int(occ.sum()), 3))
+        frame = np.clip(np.rint(f * 255), 0, 255).astype(np.uint8)
+        expected = cv2.dilate(obj.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool) if given else None
+        st = det.step(frame, obj | occ, background=np.clip(np.rint(back * 255), 0, 255).astype(np.uint8),
+                      expected=expected)
+        assert st.occluded
+        kept[given] = float((st.visible & occ & ~obj).sum()) / (occ & ~obj).sum()
+        assert (st.visible & obj & ~occ).sum() > 0.95 * (obj & ~occ).sum()
+    assert kept[False] > 0.5 and kept[True] < 0.05, kept

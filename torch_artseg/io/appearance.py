@@ -26,8 +26,9 @@ foreign although their colour is off the model:
 
 A blob inside the object's connected component is in front of the object: it is grown
 over the rest of its own object (connected pixels nearer a shade of the blob's colour than
-the object's model: an occluder's shaded side may come close to the object's colour) and
-cut out. A blob in another component is beside the object: that component is dropped.
+the object's model: an occluder's shaded side may come close to the object's colour; as
+far as ``reach`` times the blob's size, and beyond that where the object is not
+``expected``) and cut out. A blob in another component is beside the object: that component is dropped.
 
 :class:`OcclusionDetector` switches the occlusion flag on and off from the relative area
 of the blobs in front, with hysteresis, and returns the silhouette with them cut out.
@@ -396,7 +397,12 @@ class ColourModel:
             expected: optional ``bool (H, W)``, where the object is expected (e.g. its
                 parts' outlines in the last frame, grown by their motion): a foreign blob
                 inside it of the object's highlight colours is not foreign (``highlight``),
-                and no other blob grows over it. Without it, no blob is a highlight.
+                and no other blob grows over it; outside it, a blob grows over the
+                pixels nearer a shade of its colour than the object's model as far as they
+                are connected, not only ``reach`` (no object is expected there: a large
+                occluder lit in a small patch, whose dark side is close to the object's
+                colour). Without it, no blob is a highlight and every growth stops at
+                ``reach``.
 
         Returns:
             :class:`ForeignPixels` (nothing foreign before the model is learnt).
@@ -506,6 +512,16 @@ class ColourModel:
             if np.array_equal(nxt, region):
                 break
             region = nxt
+        if expected is not None:
+            # where the object is not expected, the occluder's pixels of its own shades reach
+            # as far as they are connected (a small lit patch of a large occluder whose dark
+            # side is close to the object's colour)
+            away = (grow_set & ~np.asarray(expected).astype(bool)) | region
+            n_a, lab_a = cv2.connectedComponents(away.astype(np.uint8), connectivity=8)
+            hit = np.zeros(n_a, bool)
+            hit[lab_a[region.astype(bool)]] = True
+            hit[0] = False
+            region = hit[lab_a].astype(np.uint8)
         region = cv2.dilate(region, _DISC3) & m8
         return ForeignPixels(region.astype(bool), float(sizes[keep].sum()) / area, int(len(keep)),
                              separate, beside_area)
