@@ -369,15 +369,14 @@ class ColourModel:
         (H, W)``) are the object's own highlights: at least ``highlight_inside`` of their
         pixels lie in ``expected`` and are within ``highlight`` times the model's least
         standard deviation (its noise across the shading; at least 3 grey levels) of its
-        highlight colours (:meth:`highlight_distance`)."""
-        exp = np.asarray(expected).astype(bool)
+        highlight colours (:meth:`highlight_distance`); ``expected``: ``bool (H, W)``."""
         # the model's noise across its shading: its covariance's least spread
         noise = float(np.sqrt(max(float(np.linalg.eigvalsh(self.cov)[0]), 0.0)))
         tol = max(self.highlight * noise, 3.0 / 255.0)
         out = np.zeros(len(blobs), bool)
         for i, k in enumerate(blobs):
             by, bx = np.nonzero(lab == k)
-            if exp[by, bx].mean() < self.highlight_inside:
+            if expected[by, bx].mean() < self.highlight_inside:
                 continue
             near = self.highlight_distance(frame[by, bx]) <= tol
             out[i] = near.mean() >= self.highlight_inside
@@ -409,8 +408,10 @@ class ColourModel:
         """
         frame, mask = _check_frame_mask(frame, mask)
         h, w = mask.shape
-        if expected is not None and np.shape(expected) != (h, w):
-            raise ValueError(f"expected: expected shape {(h, w)} (the frame's H, W), got {np.shape(expected)}")
+        if expected is not None:
+            if np.shape(expected) != (h, w):
+                raise ValueError(f"expected: expected shape {(h, w)} (the frame's H, W), got {np.shape(expected)}")
+            expected = np.asarray(expected).astype(bool)
         none = ForeignPixels(np.zeros((h, w), bool), 0.0, 0, np.zeros((h, w), bool), 0.0)
         if self.mean is None or not mask.any():
             return none
@@ -516,7 +517,7 @@ class ColourModel:
             # where the object is not expected, the occluder's pixels of its own shades reach
             # as far as they are connected (a small lit patch of a large occluder whose dark
             # side is close to the object's colour)
-            away = (grow_set & ~np.asarray(expected).astype(bool)) | region
+            away = (grow_set & ~expected) | region
             n_a, lab_a = cv2.connectedComponents(away.astype(np.uint8), connectivity=8)
             hit = np.zeros(n_a, bool)
             hit[lab_a[region.astype(bool)]] = True
